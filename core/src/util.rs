@@ -1,0 +1,48 @@
+//! Small deterministic helpers: uniform sampling from any `RngCore` (independent of `rand`'s
+//! distribution code, so streams stay fixed across versions) and FNV-1a trajectory hashing.
+
+use rand::RngCore;
+
+/// A uniform sample from [lo, hi) built from the top 53 bits of one `u64`.
+pub fn uniform(rng: &mut impl RngCore, lo: f64, hi: f64) -> f64 {
+    let unit = (rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
+    lo + (hi - lo) * unit
+}
+
+/// 64-bit FNV-1a over the exact bit patterns of the values fed to it.
+#[derive(Clone, Copy, Debug)]
+pub struct TrajectoryHash(u64);
+
+impl Default for TrajectoryHash {
+    fn default() -> Self {
+        Self(0xcbf2_9ce4_8422_2325)
+    }
+}
+
+impl TrajectoryHash {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    pub fn bytes(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.0 ^= u64::from(b);
+            self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+
+    pub fn f64s(&mut self, values: &[f64]) {
+        for v in values {
+            self.bytes(&v.to_bits().to_le_bytes());
+        }
+    }
+
+    pub fn finish(&self) -> u64 {
+        self.0
+    }
+
+    /// The hash as 16 lower-case hex digits.
+    pub fn hex(&self) -> String {
+        format!("{:016x}", self.0)
+    }
+}

@@ -1,0 +1,4 @@
+//! The `dynadreamer` command line: every subcommand is a function here returning its
+//! machine-readable result, so integration tests call the same code the binary runs.
+
+pub mod fleet_cmd;

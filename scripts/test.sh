@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# Sets up whatever this machine lacks, then runs every check of the project.
+# This is the README's test command and exactly what CI runs (.ci/run).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+step() { printf '\n==> %s\n' "$*"; }
+
+# Every test runner's output also goes to this log, so the closing line can total them.
+LOG=$(mktemp)
+trap 'rm -f "$LOG"' EXIT
+tests() { "$@" 2>&1 | tee -a "$LOG"; }
+
+# wasm-bindgen-cli must match the wasm-bindgen crate pinned in web/Cargo.toml exactly.
+WASM_BINDGEN_VERSION=$(sed -n 's/^wasm-bindgen = "=\([0-9.]*\)"/\1/p' web/Cargo.toml)
+[ -n "$WASM_BINDGEN_VERSION" ] || { echo "web/Cargo.toml must pin wasm-bindgen = \"=X.Y.Z\"" >&2; exit 1; }
+export PATH="$HOME/.cargo/bin:$PATH"
+
+step "toolchain components and targets"
+rustup component list --installed 2>/dev/null | grep -q '^rustfmt' || rustup component add rustfmt
+rustup component list --installed 2>/dev/null | grep -q '^clippy' || rustup component add clippy
+rustup target list --installed | grep -qx wasm32-unknown-unknown || rustup target add wasm32-unknown-unknown
+
+step "wasm-bindgen-cli $WASM_BINDGEN_VERSION and wasm-pack"
+if [ "$(wasm-bindgen --version 2>/dev/null | awk '{print $2}')" != "$WASM_BINDGEN_VERSION" ]; then
+    # Not --locked: the CLI's lock file names a webpki-roots release the registry mirror lacks.
+    cargo install wasm-bindgen-cli --version "$WASM_BINDGEN_VERSION"
+fi
+command -v wasm-pack >/dev/null || cargo install wasm-pack --locked
+
+step "cargo fmt --check"
+cargo fmt --all --check
+
+step "cargo clippy"
+cargo clippy --workspace --all-targets -- -D warnings
+
+step "cargo test"
+tests cargo test --workspace
+
+step "release build of dynadreamer-core for wasm32"
+cargo build --release -p dynadreamer-core --target wasm32-unknown-unknown
+
+step "wasm-pack test --node web"
+tests wasm-pack test --node web
+
+read -r passed failed < <(awk '/^test result:/ { p += $4; f += $6 } END { print p + 0, f + 0 }' "$LOG")
+step "all checks passed"
+echo "tests: $passed passed, $failed failed"

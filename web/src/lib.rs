@@ -1,0 +1,26 @@
+//! DynaDreamer in the browser: a wasm-bindgen API over `dynadreamer-core`. Every export returns
+//! `Result<_, JsError>`; a panic hook reports anything that slips through instead of aborting
+//! silently.
+
+use dynadreamer_core::sim::{fleet, maneuver};
+use wasm_bindgen::prelude::*;
+
+/// Installs the panic hook that forwards panic messages to the JS console.
+#[wasm_bindgen(start)]
+pub fn start() {
+    console_error_panic_hook::set_once();
+}
+
+/// Names of every fleet vehicle, training pool first.
+#[wasm_bindgen(js_name = vehicleNames)]
+pub fn vehicle_names() -> Vec<String> {
+    fleet::fleet().into_iter().map(|v| v.name).collect()
+}
+
+/// The determinism fingerprint of `vehicle` (randomised with `seed`, driven randomly for
+/// `steps` steps): 16 hex digits, identical natively and in wasm.
+#[wasm_bindgen(js_name = chassisFingerprint)]
+pub fn chassis_fingerprint(vehicle: &str, seed: u32, steps: u32) -> Result<String, JsError> {
+    maneuver::fingerprint(vehicle, u64::from(seed), steps as usize)
+        .map_err(|e| JsError::new(&e.to_string()))
+}
