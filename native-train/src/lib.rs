@@ -2,3 +2,4 @@
 //! machine-readable result, so integration tests call the same code the binary runs.
 
 pub mod fleet_cmd;
+pub mod world_cmd;

@@ -3,6 +3,7 @@
 use anyhow::{bail, Result};
 use clap::{Parser, Subcommand};
 use dynadreamer_train::fleet_cmd::{self, VehicleSource};
+use dynadreamer_train::world_cmd;
 
 #[derive(Parser)]
 #[command(
@@ -40,6 +41,14 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Draw a whole map (lanes, markings, directions, spawn points) as a PNG.
+    Map {
+        /// urban | highway
+        #[arg(long)]
+        scenario: String,
+        #[arg(long)]
+        png: String,
+    },
 }
 
 fn main() -> Result<()> {
@@ -75,6 +84,14 @@ fn main() -> Result<()> {
             } else {
                 println!("{}", fleet_cmd::format_report(&spec.name, &report));
             }
+        }
+        Command::Map { scenario, png } => {
+            let (w, h, rgb) = world_cmd::draw_map(&scenario)?;
+            world_cmd::write_png(&png, w, h, &rgb)?;
+            println!(
+                "{scenario}: {w} × {h} px at {} m/px written to {png}",
+                world_cmd::MAP_RESOLUTION
+            );
         }
     }
     Ok(())

@@ -1,8 +1,11 @@
 //! The driving simulator that replaces CarDreamer + CARLA (DESIGN.md §3).
 
+pub mod bev;
 pub mod chassis;
 pub mod fleet;
 pub mod maneuver;
+pub mod maps;
+pub mod road;
 
 pub use chassis::{Action, ActionError, Chassis, ChassisState, EgoState};
 pub use fleet::{Category, Randomisation, SpecError, Split, Theta, VehicleInstance, VehicleSpec};

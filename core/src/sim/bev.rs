@@ -1,0 +1,297 @@
+//! Bird's-eye-view rasteriser in CarDreamer's layout (paper Fig. `fig:cardreamer`; DESIGN.md §3
+//! "BEV"): ego at the centre column, heading up, 20 m ahead and 12 m behind, ±16 m sideways.
+//! Four semantic layers composited into RGB u8, back to front: road surface (dark gray) with
+//! lane markings (lighter gray), the planned route (a blue polyline about 0.9 m wide), other
+//! vehicles (filled green boxes) and the ego (a filled red box). 128 × 128 is 0.25 m/px and
+//! 64 × 64 is 0.5 m/px: the same field of view.
+//!
+//! The road layer is pre-rasterised once per map and resolution into a world-aligned class
+//! grid; a frame samples it along the ego's rotated axes (one lookup per pixel) and fills the
+//! route and vehicle polygons on top. Pure f64 arithmetic and `libm`: identical natively and
+//! in wasm.
+
+use glam::DVec2;
+
+use super::road::{Marking, RoadMap};
+
+/// Metres shown ahead of the ego, behind it, and to each side.
+pub const VIEW_AHEAD: f64 = 20.0;
+pub const VIEW_BEHIND: f64 = 12.0;
+pub const VIEW_SIDE: f64 = 16.0;
+/// Route polyline width (m).
+pub const ROUTE_WIDTH: f64 = 0.9;
+
+pub const COLOR_BACKGROUND: [u8; 3] = [0, 0, 0];
+pub const COLOR_ROAD: [u8; 3] = [70, 70, 70];
+pub const COLOR_MARKING: [u8; 3] = [170, 170, 170];
+pub const COLOR_ROUTE: [u8; 3] = [30, 80, 255];
+pub const COLOR_EGO: [u8; 3] = [230, 30, 30];
+pub const COLOR_VEHICLE: [u8; 3] = [30, 200, 60];
+
+/// Road-layer classes of the raster.
+const OFF_ROAD: u8 = 0;
+const ROAD: u8 = 1;
+const MARKING: u8 = 2;
+
+/// Fills the convex polygon `points` (pixel coordinates, x right, y down) into `image`
+/// (`width` × `height`, `channels` bytes per pixel) with `color`: every pixel whose centre is
+/// inside. `color.len()` must equal `channels`.
+pub fn fill_convex(image: &mut [u8], width: usize, height: usize, points: &[DVec2], color: &[u8]) {
+    let channels = color.len();
+    let (mut y_lo, mut y_hi) = (f64::MAX, f64::MIN);
+    for p in points {
+        y_lo = y_lo.min(p.y);
+        y_hi = y_hi.max(p.y);
+    }
+    let row_start = (y_lo - 0.5).ceil().max(0.0) as usize;
+    let row_end = ((y_hi - 0.5).floor() as i64).min(height as i64 - 1);
+    if row_end < 0 || row_start >= height {
+        return;
+    }
+    let n = points.len();
+    for row in row_start..=row_end as usize {
+        let yc = row as f64 + 0.5;
+        let (mut x_lo, mut x_hi) = (f64::MAX, f64::MIN);
+        for i in 0..n {
+            let (a, b) = (points[i], points[(i + 1) % n]);
+            if (a.y <= yc && b.y > yc) || (b.y <= yc && a.y > yc) {
+                let x = a.x + (yc - a.y) / (b.y - a.y) * (b.x - a.x);
+                x_lo = x_lo.min(x);
+                x_hi = x_hi.max(x);
+            }
+        }
+        if x_lo > x_hi {
+            continue;
+        }
+        let col_start = (x_lo - 0.5).ceil().max(0.0) as usize;
+        let col_end = ((x_hi - 0.5).floor() as i64).min(width as i64 - 1);
+        if col_end < col_start as i64 {
+            continue;
+        }
+        let base = row * width;
+        for col in col_start..=col_end as usize {
+            let k = (base + col) * channels;
+            image[k..k + channels].copy_from_slice(color);
+        }
+    }
+}
+
+/// The road layer of a whole map as a world-aligned class grid.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RoadRaster {
+    /// World position of the corner of cell (0, 0) (m) and cell size (m).
+    pub origin: DVec2,
+    pub resolution: f64,
+    pub width: usize,
+    pub height: usize,
+    /// Row-major classes, row 0 at the smallest y.
+    pub cells: Vec<u8>,
+}
+
+impl RoadRaster {
+    /// Rasterises every lane of `map` at `resolution` m per cell. Markings are drawn at least
+    /// one cell wide so they survive sampling.
+    pub fn build(map: &RoadMap, resolution: f64) -> Self {
+        let (lo, hi) = map.bounds();
+        let width = ((hi.x - lo.x) / resolution).ceil() as usize;
+        let height = ((hi.y - lo.y) / resolution).ceil() as usize;
+        let mut raster = Self {
+            origin: lo,
+            resolution,
+            width,
+            height,
+            cells: vec![OFF_ROAD; width * height],
+        };
+        let to_cell = |p: DVec2| (p - lo) / resolution;
+        let step = 0.5;
+        for lane in &map.lanes {
+            let len = lane.length();
+            let n = (len / step).ceil().max(1.0) as usize;
+            let half = 0.5 * lane.width;
+            for i in 0..n {
+                let (s0, s1) = (len * i as f64 / n as f64, len * (i + 1) as f64 / n as f64);
+                // A hair of overlap between consecutive quads keeps curves gap-free.
+                let quad = [
+                    to_cell(lane.position(s0, -half - 0.02)),
+                    to_cell(lane.position(s1 + 0.02, -half - 0.02)),
+                    to_cell(lane.position(s1 + 0.02, half + 0.02)),
+                    to_cell(lane.position(s0, half + 0.02)),
+                ];
+                fill_convex(&mut raster.cells, width, height, &quad, &[ROAD]);
+            }
+        }
+        let line = 0.3f64.max(resolution * 1.05);
+        for lane in &map.lanes {
+            let len = lane.length();
+            for (marking, side) in [(lane.marking_left, 1.0), (lane.marking_right, -1.0)] {
+                if marking == Marking::None {
+                    continue;
+                }
+                let r = side * 0.5 * lane.width;
+                let n = (len / step).ceil().max(1.0) as usize;
+                for i in 0..n {
+                    let (s0, s1) = (len * i as f64 / n as f64, len * (i + 1) as f64 / n as f64);
+                    // Dashes: 3 m painted, 3 m gap.
+                    if marking == Marking::Dashed && (0.5 * (s0 + s1)) % 6.0 >= 3.0 {
+                        continue;
+                    }
+                    let quad = [
+                        to_cell(lane.position(s0, r - 0.5 * line)),
+                        to_cell(lane.position(s1, r - 0.5 * line)),
+                        to_cell(lane.position(s1, r + 0.5 * line)),
+                        to_cell(lane.position(s0, r + 0.5 * line)),
+                    ];
+                    fill_convex(&mut raster.cells, width, height, &quad, &[MARKING]);
+                }
+            }
+        }
+        raster
+    }
+
+    /// Class at world point `p` (off-road outside the grid).
+    pub fn class_at(&self, p: DVec2) -> u8 {
+        let c = (p - self.origin) / self.resolution;
+        if c.x < 0.0 || c.y < 0.0 {
+            return OFF_ROAD;
+        }
+        let (x, y) = (c.x as usize, c.y as usize);
+        if x >= self.width || y >= self.height {
+            return OFF_ROAD;
+        }
+        self.cells[y * self.width + x]
+    }
+
+    /// The whole map as an RGB image, north up (for `dynadreamer map`).
+    pub fn to_rgb(&self) -> Vec<u8> {
+        let mut rgb = vec![0u8; self.width * self.height * 3];
+        for y in 0..self.height {
+            // Image row 0 is the map's largest y.
+            let src = (self.height - 1 - y) * self.width;
+            for x in 0..self.width {
+                let color = class_color(self.cells[src + x]);
+                rgb[(y * self.width + x) * 3..][..3].copy_from_slice(&color);
+            }
+        }
+        rgb
+    }
+}
+
+fn class_color(class: u8) -> [u8; 3] {
+    match class {
+        ROAD => COLOR_ROAD,
+        MARKING => COLOR_MARKING,
+        _ => COLOR_BACKGROUND,
+    }
+}
+
+/// An oriented box in the world: centre (m), heading (rad), length and width (m).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct WorldBox {
+    pub center: DVec2,
+    pub heading: f64,
+    pub length: f64,
+    pub width: f64,
+}
+
+impl WorldBox {
+    /// Corners, counter-clockwise from front-left... in world coordinates.
+    pub fn corners(&self) -> [DVec2; 4] {
+        let f = DVec2::new(libm::cos(self.heading), libm::sin(self.heading)) * (0.5 * self.length);
+        let l = DVec2::new(-libm::sin(self.heading), libm::cos(self.heading)) * (0.5 * self.width);
+        [
+            self.center + f + l,
+            self.center - f + l,
+            self.center - f - l,
+            self.center + f - l,
+        ]
+    }
+}
+
+/// Renders BEV frames of one size.
+#[derive(Clone, Debug)]
+pub struct BevRenderer {
+    pub size: usize,
+    /// Metres per pixel.
+    pub resolution: f64,
+    raster: RoadRaster,
+}
+
+impl BevRenderer {
+    /// `size` must be 64 or 128 (other sizes work, with the same field of view).
+    pub fn new(map: &RoadMap, size: usize) -> Self {
+        let resolution = (VIEW_AHEAD + VIEW_BEHIND) / size as f64;
+        Self {
+            size,
+            resolution,
+            raster: RoadRaster::build(map, resolution),
+        }
+    }
+
+    /// World point → pixel coordinates (x right, y down) for an ego at `ego` with `heading`.
+    pub fn to_pixel(&self, ego: DVec2, heading: f64, p: DVec2) -> DVec2 {
+        let d = p - ego;
+        let (sin, cos) = (libm::sin(heading), libm::cos(heading));
+        let ahead = d.x * cos + d.y * sin;
+        let left = -d.x * sin + d.y * cos;
+        DVec2::new(
+            (VIEW_SIDE - left) / self.resolution,
+            (VIEW_AHEAD - ahead) / self.resolution,
+        )
+    }
+
+    /// Renders one RGB frame (size × size × 3, row-major, top row = farthest ahead) into `out`.
+    pub fn render(&self, ego: &WorldBox, route: &[DVec2], others: &[WorldBox], out: &mut Vec<u8>) {
+        let n = self.size;
+        out.clear();
+        out.resize(n * n * 3, 0);
+        let (sin, cos) = (libm::sin(ego.heading), libm::cos(ego.heading));
+        let forward = DVec2::new(cos, sin);
+        let left = DVec2::new(-sin, cos);
+        let res = self.resolution;
+        // Pixel (col, row) centre = ego + forward·(AHEAD − (row+½)·res) + left·(SIDE − (col+½)·res).
+        for row in 0..n {
+            let ahead = VIEW_AHEAD - (row as f64 + 0.5) * res;
+            let mut p = ego.center + forward * ahead + left * (VIEW_SIDE - 0.5 * res);
+            let step = -left * res;
+            let base = row * n * 3;
+            for col in 0..n {
+                let class = self.raster.class_at(p);
+                if class != OFF_ROAD {
+                    out[base + col * 3..base + col * 3 + 3].copy_from_slice(&class_color(class));
+                }
+                p += step;
+            }
+        }
+        let view_radius = VIEW_AHEAD.max(VIEW_SIDE) * 1.5;
+        for pair in route.windows(2) {
+            let (a, b) = (pair[0], pair[1]);
+            if (a - ego.center).length() > view_radius && (b - ego.center).length() > view_radius {
+                continue;
+            }
+            let along = b - a;
+            let length = along.length();
+            if length < 1e-9 {
+                continue;
+            }
+            // Segments overlap by half a width so joints stay filled on curves.
+            let t = along / length * (0.5 * ROUTE_WIDTH);
+            let w = DVec2::new(-t.y, t.x);
+            let quad = [a - t + w, b + t + w, b + t - w, a - t - w]
+                .map(|p| self.to_pixel(ego.center, ego.heading, p));
+            fill_convex(out, n, n, &quad, &COLOR_ROUTE);
+        }
+        for other in others {
+            if (other.center - ego.center).length() > view_radius + other.length {
+                continue;
+            }
+            let corners = other
+                .corners()
+                .map(|p| self.to_pixel(ego.center, ego.heading, p));
+            fill_convex(out, n, n, &corners, &COLOR_VEHICLE);
+        }
+        let corners = ego
+            .corners()
+            .map(|p| self.to_pixel(ego.center, ego.heading, p));
+        fill_convex(out, n, n, &corners, &COLOR_EGO);
+    }
+}
