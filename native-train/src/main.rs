@@ -41,6 +41,35 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Run episodes with the expert or random actions and print outcome rates.
+    Rollout {
+        #[arg(long, default_value = "urban")]
+        scenario: String,
+        /// A fleet vehicle name, train-pool or zero-shot.
+        #[arg(long, default_value = "train-pool")]
+        vehicle: String,
+        #[arg(long, default_value = "expert")]
+        policy: String,
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 64)]
+        bev: usize,
+        /// Write every BEV frame as PNG into this folder.
+        #[arg(long)]
+        png_dir: Option<String>,
+        /// Write one PNG strip of the first episode's frames, every 10th step, up to 10.
+        #[arg(long)]
+        strip: Option<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
     /// Draw a whole map (lanes, markings, directions, spawn points) as a PNG.
     Map {
         /// urban | highway
@@ -48,6 +77,21 @@ enum Command {
         scenario: String,
         #[arg(long)]
         png: String,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Env steps per second on one thread, with and without BEV rendering.
+    Sim {
+        #[arg(long, default_value = "urban")]
+        scenario: String,
+        #[arg(long, default_value_t = 128)]
+        bev: usize,
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -83,6 +127,81 @@ fn main() -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&value)?);
             } else {
                 println!("{}", fleet_cmd::format_report(&spec.name, &report));
+            }
+        }
+        Command::Rollout {
+            scenario,
+            vehicle,
+            policy,
+            episodes,
+            seed,
+            bev,
+            png_dir,
+            strip,
+            json,
+        } => {
+            if let Some(dir) = &png_dir {
+                std::fs::create_dir_all(dir)?;
+            }
+            let mut write_error = None;
+            let mut strip_frames: Vec<Vec<u8>> = Vec::new();
+            let report = world_cmd::rollout(
+                &scenario,
+                &vehicle,
+                world_cmd::Policy::parse(&policy)?,
+                episodes,
+                seed,
+                bev,
+                |e, t, frame| {
+                    if e == 0 && t % 10 == 0 && strip_frames.len() < 10 {
+                        strip_frames.push(frame.to_vec());
+                    }
+                    if let Some(dir) = &png_dir {
+                        let path = format!("{dir}/ep{e:03}_t{t:03}.png");
+                        if let Err(err) = world_cmd::write_png(&path, bev, bev, frame) {
+                            write_error.get_or_insert(err);
+                        }
+                    }
+                },
+            )?;
+            if let Some(err) = write_error {
+                return Err(err);
+            }
+            if let Some(path) = &strip {
+                let (w, rgb) = world_cmd::strip(&strip_frames, bev);
+                world_cmd::write_png(path, w, bev, &rgb)?;
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                println!(
+                    "{} {} {} over {} episodes: success {:.1}%, collision {:.1}%, out-of-lane {:.1}%, timeout {:.1}%, mean reward {:.1}, mean length {:.0} steps, hash {}",
+                    report.scenario, report.vehicle, report.policy, report.episodes, 100.0 * report.success_rate,
+                    100.0 * report.collision_rate, 100.0 * report.out_of_lane_rate, 100.0 * report.timeout_rate,
+                    report.mean_reward, report.mean_length, report.trajectory_hash
+                );
+                for (v, c, o, t) in &report.failures {
+                    println!("  {v}: {c} collisions, {o} out of lane, {t} timeouts");
+                }
+            }
+        }
+        Command::Bench {
+            what:
+                BenchCommand::Sim {
+                    scenario,
+                    bev,
+                    seconds,
+                    json,
+                },
+        } => {
+            let report = world_cmd::bench_sim(&scenario, bev, seconds)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                println!(
+                    "{} with {} NPCs, BEV {}: {:.0} env steps/s rendering, {:.0} without (one thread); expert {:.1} µs/step",
+                    report.scenario, report.npcs, report.bev, report.steps_per_sec_render, report.steps_per_sec_no_render, report.expert_us_per_step
+                );
             }
         }
         Command::Map { scenario, png } => {

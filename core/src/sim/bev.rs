@@ -84,9 +84,14 @@ pub struct RoadRaster {
     pub resolution: f64,
     pub width: usize,
     pub height: usize,
-    /// Row-major classes, row 0 at the smallest y.
-    pub cells: Vec<u8>,
+    /// Classes in 8 × 8 tiles (one 64-byte cache line each, tiles row-major, row 0 at the
+    /// smallest y): a frame's rotated walk then stays within a few hundred cache lines.
+    cells: Vec<u8>,
+    tiles_x: usize,
 }
+
+/// Side of a raster tile (cells).
+const TILE: usize = 8;
 
 impl RoadRaster {
     /// Rasterises every lane of `map` at `resolution` m per cell. Markings are drawn at least
@@ -95,13 +100,7 @@ impl RoadRaster {
         let (lo, hi) = map.bounds();
         let width = ((hi.x - lo.x) / resolution).ceil() as usize;
         let height = ((hi.y - lo.y) / resolution).ceil() as usize;
-        let mut raster = Self {
-            origin: lo,
-            resolution,
-            width,
-            height,
-            cells: vec![OFF_ROAD; width * height],
-        };
+        let mut linear = vec![OFF_ROAD; width * height];
         let to_cell = |p: DVec2| (p - lo) / resolution;
         let step = 0.5;
         for lane in &map.lanes {
@@ -117,7 +116,7 @@ impl RoadRaster {
                     to_cell(lane.position(s1 + 0.02, half + 0.02)),
                     to_cell(lane.position(s0, half + 0.02)),
                 ];
-                fill_convex(&mut raster.cells, width, height, &quad, &[ROAD]);
+                fill_convex(&mut linear, width, height, &quad, &[ROAD]);
             }
         }
         let line = 0.3f64.max(resolution * 1.05);
@@ -141,11 +140,36 @@ impl RoadRaster {
                         to_cell(lane.position(s1, r + 0.5 * line)),
                         to_cell(lane.position(s0, r + 0.5 * line)),
                     ];
-                    fill_convex(&mut raster.cells, width, height, &quad, &[MARKING]);
+                    fill_convex(&mut linear, width, height, &quad, &[MARKING]);
                 }
             }
         }
+        let tiles_x = width.div_ceil(TILE);
+        let tiles_y = height.div_ceil(TILE);
+        let mut raster = Self {
+            origin: lo,
+            resolution,
+            width,
+            height,
+            cells: vec![OFF_ROAD; tiles_x * tiles_y * TILE * TILE],
+            tiles_x,
+        };
+        for y in 0..height {
+            for x in 0..width {
+                let k = raster.tiled_index(x, y);
+                raster.cells[k] = linear[y * width + x];
+            }
+        }
         raster
+    }
+
+    fn tiled_index(&self, x: usize, y: usize) -> usize {
+        ((y / TILE) * self.tiles_x + x / TILE) * (TILE * TILE) + (y % TILE) * TILE + x % TILE
+    }
+
+    /// Class of cell (x, y), which must lie inside the raster.
+    pub fn cell(&self, x: usize, y: usize) -> u8 {
+        self.cells[self.tiled_index(x, y)]
     }
 
     /// Class at world point `p` (off-road outside the grid).
@@ -158,7 +182,7 @@ impl RoadRaster {
         if x >= self.width || y >= self.height {
             return OFF_ROAD;
         }
-        self.cells[y * self.width + x]
+        self.cell(x, y)
     }
 
     /// The whole map as an RGB image, north up (for `dynadreamer map`).
@@ -166,9 +190,9 @@ impl RoadRaster {
         let mut rgb = vec![0u8; self.width * self.height * 3];
         for y in 0..self.height {
             // Image row 0 is the map's largest y.
-            let src = (self.height - 1 - y) * self.width;
+            let src = self.height - 1 - y;
             for x in 0..self.width {
-                let color = class_color(self.cells[src + x]);
+                let color = class_color(self.cell(x, src));
                 rgb[(y * self.width + x) * 3..][..3].copy_from_slice(&color);
             }
         }
@@ -229,14 +253,7 @@ impl BevRenderer {
 
     /// World point → pixel coordinates (x right, y down) for an ego at `ego` with `heading`.
     pub fn to_pixel(&self, ego: DVec2, heading: f64, p: DVec2) -> DVec2 {
-        let d = p - ego;
-        let (sin, cos) = (libm::sin(heading), libm::cos(heading));
-        let ahead = d.x * cos + d.y * sin;
-        let left = -d.x * sin + d.y * cos;
-        DVec2::new(
-            (VIEW_SIDE - left) / self.resolution,
-            (VIEW_AHEAD - ahead) / self.resolution,
-        )
+        Frame::new(self, ego, heading).pixel(p)
     }
 
     /// Renders one RGB frame (size × size × 3, row-major, top row = farthest ahead) into `out`.
@@ -244,28 +261,13 @@ impl BevRenderer {
         let n = self.size;
         out.clear();
         out.resize(n * n * 3, 0);
-        let (sin, cos) = (libm::sin(ego.heading), libm::cos(ego.heading));
-        let forward = DVec2::new(cos, sin);
-        let left = DVec2::new(-sin, cos);
-        let res = self.resolution;
-        // Pixel (col, row) centre = ego + forward·(AHEAD − (row+½)·res) + left·(SIDE − (col+½)·res).
-        for row in 0..n {
-            let ahead = VIEW_AHEAD - (row as f64 + 0.5) * res;
-            let mut p = ego.center + forward * ahead + left * (VIEW_SIDE - 0.5 * res);
-            let step = -left * res;
-            let base = row * n * 3;
-            for col in 0..n {
-                let class = self.raster.class_at(p);
-                if class != OFF_ROAD {
-                    out[base + col * 3..base + col * 3 + 3].copy_from_slice(&class_color(class));
-                }
-                p += step;
-            }
-        }
+        let frame = Frame::new(self, ego.center, ego.heading);
+        self.draw_road(&frame, out);
         let view_radius = VIEW_AHEAD.max(VIEW_SIDE) * 1.5;
+        let near = |p: DVec2| (p - ego.center).length_squared() < view_radius * view_radius;
         for pair in route.windows(2) {
             let (a, b) = (pair[0], pair[1]);
-            if (a - ego.center).length() > view_radius && (b - ego.center).length() > view_radius {
+            if !near(a) && !near(b) {
                 continue;
             }
             let along = b - a;
@@ -276,22 +278,89 @@ impl BevRenderer {
             // Segments overlap by half a width so joints stay filled on curves.
             let t = along / length * (0.5 * ROUTE_WIDTH);
             let w = DVec2::new(-t.y, t.x);
-            let quad = [a - t + w, b + t + w, b + t - w, a - t - w]
-                .map(|p| self.to_pixel(ego.center, ego.heading, p));
+            let quad = [a - t + w, b + t + w, b + t - w, a - t - w].map(|p| frame.pixel(p));
             fill_convex(out, n, n, &quad, &COLOR_ROUTE);
         }
         for other in others {
-            if (other.center - ego.center).length() > view_radius + other.length {
+            let reach = view_radius + other.length;
+            if (other.center - ego.center).length_squared() > reach * reach {
                 continue;
             }
-            let corners = other
-                .corners()
-                .map(|p| self.to_pixel(ego.center, ego.heading, p));
+            let corners = other.corners().map(|p| frame.pixel(p));
             fill_convex(out, n, n, &corners, &COLOR_VEHICLE);
         }
-        let corners = ego
-            .corners()
-            .map(|p| self.to_pixel(ego.center, ego.heading, p));
+        let corners = ego.corners().map(|p| frame.pixel(p));
         fill_convex(out, n, n, &corners, &COLOR_EGO);
+    }
+
+    /// The road layer: each pixel centre sampled from the raster along the ego's axes. The
+    /// raster coordinates step in 44.20 fixed point (exact and identical on every platform);
+    /// when the whole frame lies inside the raster no per-pixel bounds test is needed.
+    fn draw_road(&self, frame: &Frame, out: &mut [u8]) {
+        const FRACTION: f64 = (1u64 << 20) as f64;
+        let n = self.size;
+        let raster = &self.raster;
+        let res = self.resolution;
+        let inv = 1.0 / raster.resolution;
+        // Raster-cell coordinates of pixel (0, 0)'s centre and the steps per column and row.
+        let origin = frame.ego
+            + frame.forward * (VIEW_AHEAD - 0.5 * res)
+            + frame.left * (VIEW_SIDE - 0.5 * res);
+        let start = (origin - raster.origin) * inv;
+        let col_step = -frame.left * (res * inv);
+        let row_step = -frame.forward * (res * inv);
+        let fixed = |v: f64| libm::floor(v * FRACTION) as i64;
+        let (sx, sy) = (fixed(start.x), fixed(start.y));
+        let (cx, cy) = (fixed(col_step.x), fixed(col_step.y));
+        let (rx, ry) = (fixed(row_step.x), fixed(row_step.y));
+        let last = n as i64 - 1;
+        let corners = [(0, 0), (last, 0), (0, last), (last, last)]
+            .map(|(c, r)| (sx + c * cx + r * rx, sy + c * cy + r * ry));
+        let limit_x = (raster.width as i64) << 20;
+        let limit_y = (raster.height as i64) << 20;
+        let inside = corners
+            .iter()
+            .all(|&(x, y)| x >= 0 && y >= 0 && x < limit_x && y < limit_y);
+        let colors = [COLOR_BACKGROUND, COLOR_ROAD, COLOR_MARKING];
+        for (row, pixels) in out.chunks_exact_mut(n * 3).enumerate() {
+            let (mut x, mut y) = (sx + row as i64 * rx, sy + row as i64 * ry);
+            for pixel in pixels.chunks_exact_mut(3) {
+                if inside || (x >= 0 && y >= 0 && x < limit_x && y < limit_y) {
+                    // Unconditional write: the background colour is black, like the cleared frame.
+                    let class = raster.cell((x >> 20) as usize, (y >> 20) as usize);
+                    pixel.copy_from_slice(&colors[class as usize]);
+                }
+                x += cx;
+                y += cy;
+            }
+        }
+    }
+}
+
+/// The ego's axes for one frame, computed once.
+struct Frame {
+    ego: DVec2,
+    forward: DVec2,
+    left: DVec2,
+    inv_resolution: f64,
+}
+
+impl Frame {
+    fn new(renderer: &BevRenderer, ego: DVec2, heading: f64) -> Self {
+        let (sin, cos) = (libm::sin(heading), libm::cos(heading));
+        Self {
+            ego,
+            forward: DVec2::new(cos, sin),
+            left: DVec2::new(-sin, cos),
+            inv_resolution: 1.0 / renderer.resolution,
+        }
+    }
+
+    fn pixel(&self, p: DVec2) -> DVec2 {
+        let d = p - self.ego;
+        DVec2::new(
+            (VIEW_SIDE - d.dot(self.left)) * self.inv_resolution,
+            (VIEW_AHEAD - d.dot(self.forward)) * self.inv_resolution,
+        )
     }
 }

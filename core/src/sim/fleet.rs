@@ -379,7 +379,7 @@ pub fn steer_curve_gain(curve: &[SteerKnot], v: f64) -> f64 {
 }
 
 /// Error in a vehicle specification; names the offending field.
-#[derive(Debug, thiserror::Error, PartialEq)]
+#[derive(Debug, Clone, thiserror::Error, PartialEq)]
 pub enum SpecError {
     #[error("vehicle spec: invalid TOML: {0}")]
     Parse(String),

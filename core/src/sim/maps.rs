@@ -18,7 +18,7 @@ use core::f64::consts::{FRAC_PI_2, PI};
 /// Lane width (m).
 pub const LANE_WIDTH: f64 = 3.5;
 /// Speed limits (m/s).
-pub const URBAN_SPEED: f64 = 12.0;
+pub const URBAN_SPEED: f64 = 14.0;
 pub const HIGHWAY_SPEED: f64 = 25.0;
 
 fn dir(h: f64) -> DVec2 {
@@ -342,11 +342,14 @@ impl Builder {
     }
 
     /// Fills node `node` with connectors: straight lane i → lane i, right turns from the
-    /// outermost lane, left turns from the innermost, no U-turns.
+    /// outermost lane, left turns from the innermost, no U-turns. Straight movements on the
+    /// major road have right of way: the road with more lanes, or at a tie the one closer to
+    /// the x axis; at a T-junction only the through road goes straight.
     fn junction(&mut self, node: usize) {
         let junction = self.junctions;
         self.junctions += 1;
         let arms = self.arms[node].clone();
+        let first = self.lanes.len();
         for (i, from) in arms.iter().enumerate() {
             let Some(&first_in) = from.incoming.first() else {
                 continue;
@@ -370,6 +373,35 @@ impl Builder {
                     self.connector(from.incoming[0], to.outgoing[0], junction);
                 }
             }
+        }
+        let straight = |b: &Self, id: LaneId| {
+            let l = &b.lanes[id];
+            super::chassis::wrap_angle(l.heading(l.length()) - l.heading(0.0)).abs() < 0.5
+        };
+        let lanes_in = |b: &Self, id: LaneId| {
+            let from = (0..b.lanes.len()).find(|&p| b.lanes[p].successors.contains(&id));
+            arms.iter()
+                .find(|a| from.is_some_and(|f| a.incoming.contains(&f)))
+                .map_or(0, |a| a.incoming.len())
+        };
+        let straights: Vec<LaneId> = (first..self.lanes.len())
+            .filter(|&id| straight(self, id))
+            .collect();
+        let most = straights
+            .iter()
+            .map(|&id| lanes_in(self, id))
+            .max()
+            .unwrap_or(0);
+        let x_aligned = |b: &Self, id: LaneId| libm::cos(b.lanes[id].heading(0.0)).abs() > 0.7;
+        let majors: Vec<LaneId> = straights
+            .iter()
+            .copied()
+            .filter(|&id| lanes_in(self, id) == most)
+            .collect();
+        let any_x = majors.iter().any(|&id| x_aligned(self, id));
+        let any_y = majors.iter().any(|&id| !x_aligned(self, id));
+        for id in majors {
+            self.lanes[id].priority = !(any_x && any_y) || x_aligned(self, id);
         }
     }
 
@@ -437,7 +469,8 @@ impl Builder {
             if entry {
                 // Entering traffic joins the outer ring lane that starts at this cut.
                 for &lane in &arm.incoming {
-                    self.connector(lane, ring[c][1], junction);
+                    let entry = self.connector(lane, ring[c][1], junction);
+                    self.lanes[entry].yield_at_end = true;
                 }
             } else {
                 // Exits leave from the outer ring lane that ends at this cut.

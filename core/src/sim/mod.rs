@@ -2,10 +2,14 @@
 
 pub mod bev;
 pub mod chassis;
+pub mod env;
+pub mod expert;
 pub mod fleet;
 pub mod maneuver;
 pub mod maps;
 pub mod road;
+pub mod task;
+pub mod traffic;
 
 pub use chassis::{Action, ActionError, Chassis, ChassisState, EgoState};
 pub use fleet::{Category, Randomisation, SpecError, Split, Theta, VehicleInstance, VehicleSpec};

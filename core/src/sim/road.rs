@@ -248,6 +248,13 @@ pub struct Lane {
     pub junction: Option<usize>,
     /// Speed limit (m/s).
     pub speed_limit: f64,
+    /// Traffic at the end of this lane gives way to the successor's other predecessors
+    /// (roundabout entries, on-ramps).
+    #[serde(default)]
+    pub yield_at_end: bool,
+    /// A junction connector with right of way (straight on the major road).
+    #[serde(default)]
+    pub priority: bool,
     /// Cumulative arc length at the start of each piece (derived).
     #[serde(skip)]
     starts: Vec<f64>,
@@ -266,6 +273,8 @@ impl Lane {
             right: None,
             junction: None,
             speed_limit,
+            yield_at_end: false,
+            priority: false,
             starts: Vec::new(),
         };
         lane.update_starts();
@@ -309,6 +318,18 @@ impl Lane {
         c.pos + DVec2::new(-libm::sin(c.heading), libm::cos(c.heading)) * r
     }
 
+    /// Centreline curvature at `s` (1/m), without evaluating the position.
+    pub fn curvature(&self, s: f64) -> f64 {
+        let i = self.piece_at(s);
+        match self.pieces[i] {
+            Piece::Line { .. } => 0.0,
+            Piece::Arc { curvature, .. } => curvature,
+            Piece::Clothoid { k0, k1, length, .. } => {
+                k0 + (k1 - k0) * ((s - self.starts[i]) / length).clamp(0.0, 1.0)
+            }
+        }
+    }
+
     pub fn heading(&self, s: f64) -> f64 {
         self.center(s).heading
     }
@@ -316,18 +337,13 @@ impl Lane {
     /// Curvilinear coordinates (s, r) of a world point: the projection onto the piece whose
     /// range contains it (the nearest such one), or onto the nearer end.
     pub fn local(&self, p: DVec2) -> (f64, f64) {
-        let last = self.pieces.len() - 1;
+        // The piece whose range holds the projection wins; beyond a piece's ends its cost
+        // grows with the overshoot, so a closed loop's seam picks the right side.
         let mut best: Option<(f64, f64, f64)> = None;
         for (i, piece) in self.pieces.iter().enumerate() {
             let (u, r) = piece.project(p);
-            let len = piece.length();
-            let inside = (u >= -1e-9 || i == 0) && (u <= len + 1e-9 || i == last);
-            // Outside its range a piece only counts by its distance to the nearest end.
-            let cost = if inside {
-                r.abs()
-            } else {
-                (piece.point(u.clamp(0.0, len)).pos - p).length()
-            };
+            let overshoot = (-u).max(u - piece.length()).max(0.0);
+            let cost = libm::hypot(r, overshoot);
             if best.is_none_or(|b| cost < b.2) {
                 best = Some((self.starts[i] + u, r, cost));
             }
@@ -385,6 +401,9 @@ struct LaneGrid {
 impl LaneGrid {
     const CELL: f64 = 16.0;
 
+    /// Lists each lane in every cell its surface touches (sampled every 2 m along it, with
+    /// the half-width plus a margin around each sample), not in its whole bounding box: a
+    /// loop road would otherwise sit in every cell of the map.
     fn build(lanes: &[Lane]) -> Self {
         let bounds: Vec<(DVec2, DVec2)> = lanes.iter().map(Lane::bounds).collect();
         let lo = bounds
@@ -404,12 +423,21 @@ impl LaneGrid {
             ny,
             cells: vec![Vec::new(); nx * ny],
         };
-        for (id, (a, b)) in bounds.iter().enumerate() {
-            let (x0, y0) = grid.cell_of(*a);
-            let (x1, y1) = grid.cell_of(*b);
-            for y in y0..=y1 {
-                for x in x0..=x1 {
-                    grid.cells[y * nx + x].push(id);
+        for (id, lane) in lanes.iter().enumerate() {
+            let len = lane.length();
+            let n = (len / 2.0).ceil().max(1.0) as usize;
+            let reach = DVec2::splat(0.5 * lane.width + 2.0);
+            for i in 0..=n {
+                let p = lane.center(len * i as f64 / n as f64).pos;
+                let (x0, y0) = grid.cell_of(p - reach);
+                let (x1, y1) = grid.cell_of(p + reach);
+                for y in y0..=y1 {
+                    for x in x0..=x1 {
+                        let cell = &mut grid.cells[y * nx + x];
+                        if cell.last() != Some(&id) && !cell.contains(&id) {
+                            cell.push(id);
+                        }
+                    }
                 }
             }
         }

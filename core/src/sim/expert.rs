@@ -1,0 +1,145 @@
+//! The expert driver: route-following pure pursuit, speed control toward v_des with curve
+//! speeds, IDM gap keeping to the leader on the route, and the same junction admission and
+//! merge yielding as the background traffic. Used for data collection, tests, and as the
+//! reference for what success rate is achievable. It reads privileged state (route, traffic,
+//! the vehicle's own geometry and actuator limits), as an expert may.
+
+use glam::DVec2;
+
+use super::chassis::Action;
+use super::env::DrivingEnv;
+use super::road::LaneId;
+use super::traffic::{admission_distance, idm_accel, Traffic};
+
+/// Lateral acceleration the expert accepts in curves (m/s²), before the friction cap.
+pub const EXPERT_LATERAL_ACCEL: f64 = 3.0;
+
+/// State the expert carries between steps.
+#[derive(Clone, Debug, Default)]
+pub struct Expert {
+    /// The junction lane it holds a grant for.
+    granted: Option<LaneId>,
+    /// Since when (traffic time, s) it has waited at a junction.
+    waiting_since: Option<f64>,
+}
+
+impl Expert {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// The action for the current state of `env` (which must be running). Updates the
+    /// traffic's record of the ego's junction grant.
+    pub fn act(&mut self, env: &mut DrivingEnv) -> Action {
+        let assets = std::sync::Arc::clone(env.assets());
+        let map = &assets.map;
+        let (Some(chassis), Some(world)) = (env.chassis(), env.world()) else {
+            return Action::ZERO;
+        };
+        let vehicle = chassis.vehicle();
+        let s = chassis.state;
+        let v = s.vx.max(0.0);
+        let forward = DVec2::from_angle(s.yaw);
+        let pos = DVec2::new(s.x, s.y);
+        let wps = &world.route.waypoints;
+        let index = world.route_state.index.min(wps.len() - 1);
+
+        // Pure pursuit from the rear axle.
+        let rear = pos - forward * vehicle.lr;
+        let lookahead = (0.5 * v + 4.0 + 0.5 * vehicle.wheelbase()).clamp(5.0, 20.0);
+        let target = wps[index..]
+            .iter()
+            .find(|w| (w.pos - rear).length() >= lookahead)
+            .map_or(wps[wps.len() - 1].pos, |w| w.pos);
+        let to_target = target - rear;
+        let alpha = libm::atan2(forward.perp_dot(to_target), forward.dot(to_target));
+        let curvature = 2.0 * libm::sin(alpha) / to_target.length().max(1.0);
+        let delta = libm::atan(curvature * vehicle.wheelbase());
+        let steer = delta / (vehicle.steer_gain(v) * vehicle.delta_max);
+
+        // Desired speed: target speed, lane limit, curve speeds ahead with room to slow down.
+        let lane_here = wps[index].lane;
+        let friction_cap = 0.4 * vehicle.mu * super::fleet::GRAVITY;
+        let a_lat = EXPERT_LATERAL_ACCEL.min(friction_cap);
+        let mut v0 = env
+            .config
+            .reward
+            .v_des
+            .min(map.lanes[lane_here].speed_limit);
+        let horizon = ((60.0 / super::task::WAYPOINT_SPACING) as usize).min(wps.len() - index - 1);
+        let step = 4;
+        let mut k = index;
+        while k + step <= index + horizon {
+            let (a, b) = (wps[k], wps[k + step]);
+            let kappa = super::chassis::wrap_angle(b.heading - a.heading).abs()
+                / (step as f64 * super::task::WAYPOINT_SPACING);
+            let distance = (k - index) as f64 * super::task::WAYPOINT_SPACING;
+            if kappa > 1e-3 {
+                let v_curve = libm::sqrt(a_lat / kappa);
+                v0 = v0.min(libm::sqrt(v_curve * v_curve + 2.0 * 2.0 * distance));
+            }
+            k += step;
+        }
+        // Slow to a stop at the destination.
+        let to_goal = (wps.len() - 1 - index) as f64 * super::task::WAYPOINT_SPACING;
+        v0 = v0.min(libm::sqrt(2.0 * 2.0 * to_goal) + 2.0);
+
+        // Leader on the route lanes ahead.
+        let lane = wps[index].lane;
+        let lane_s = wps[index].s;
+        let mut plan: Vec<LaneId> = Vec::new();
+        for w in &wps[index..] {
+            if w.lane != lane && plan.last() != Some(&w.lane) {
+                plan.push(w.lane);
+                if plan.len() == 4 {
+                    break;
+                }
+            }
+        }
+        let traffic: &Traffic = &world.traffic;
+        let own_length = vehicle.base.length;
+        let leader = traffic
+            .leader(map, lane, lane_s, &plan, None)
+            .map(|(d, o)| (d - 0.5 * (own_length + o.length), o.speed));
+        let mut accel = idm_accel(v, v0, leader);
+
+        // Junction admission and merge yielding, as the traffic does it.
+        if self
+            .granted
+            .is_some_and(|g| g == lane || !plan.contains(&g))
+        {
+            self.granted = None;
+        }
+        let mut grant = None;
+        if let Some((&next, stop)) = plan
+            .first()
+            .and_then(|n| Some((n, assets.index.stop_point(map, lane, lane_s, *n)?)))
+        {
+            let to_end = stop - lane_s;
+            if self.granted != Some(next) && to_end < admission_distance(v) + 0.5 * own_length {
+                let since = *self.waiting_since.get_or_insert(traffic.time);
+                if traffic.may_enter(map, &assets.index, lane, next, None, since) {
+                    grant = Some(next);
+                    self.waiting_since = None;
+                } else {
+                    accel = accel.min(idm_accel(
+                        v,
+                        v0,
+                        Some((to_end - 0.5 * own_length - 0.5, 0.0)),
+                    ));
+                }
+            }
+        }
+        if grant.is_some() {
+            self.granted = grant;
+        }
+        let force = vehicle.mass * accel + chassis.resistance(v);
+        let acc = if force >= 0.0 {
+            force / chassis.drive_force_limit(v)
+        } else {
+            force / chassis.brake_force_limit()
+        };
+        env.set_ego_grant(self.granted);
+        Action::clamped(acc, steer)
+    }
+}
