@@ -1,7 +1,14 @@
 //! Small deterministic helpers: uniform sampling from any `RngCore` (independent of `rand`'s
 //! distribution code, so streams stay fixed across versions) and FNV-1a trajectory hashing.
 
+use glam::DVec2;
 use rand::RngCore;
+
+/// Unit vector at `angle` (rad) from `libm`: glam's `from_angle` uses the platform's sin/cos,
+/// which differ between native and wasm in the last bit.
+pub fn unit(angle: f64) -> DVec2 {
+    DVec2::new(libm::cos(angle), libm::sin(angle))
+}
 
 /// A uniform sample from [lo, hi) built from the top 53 bits of one `u64`.
 pub fn uniform(rng: &mut impl RngCore, lo: f64, hi: f64) -> f64 {

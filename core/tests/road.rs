@@ -118,3 +118,68 @@ fn curvilinear_frame_inverts_on_every_piece_type() {
         }
     }
 }
+
+mod properties {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn piece() -> impl Strategy<Value = Piece> {
+        let start = (-200.0..200.0f64, -200.0..200.0f64).prop_map(|(x, y)| DVec2::new(x, y));
+        let heading = -3.1..3.1f64;
+        prop_oneof![
+            (start.clone(), heading.clone(), 1.0..120.0f64).prop_map(|(start, heading, length)| {
+                Piece::Line {
+                    start,
+                    heading,
+                    length,
+                }
+            }),
+            // Radii from 10 m, arcs up to 300° (a roundabout ring segment is far less).
+            (
+                start.clone(),
+                heading.clone(),
+                10.0..300.0f64,
+                prop::bool::ANY,
+                0.05..0.83f64
+            )
+                .prop_map(|(start, heading, radius, left, turns)| {
+                    let curvature = if left { 1.0 } else { -1.0 } / radius;
+                    Piece::Arc {
+                        start,
+                        heading,
+                        curvature,
+                        length: turns * std::f64::consts::TAU * radius,
+                    }
+                }),
+            (start, heading, -0.04..0.04f64, -0.04..0.04f64, 5.0..80.0f64).prop_map(
+                |(start, heading, k0, k1, length)| Piece::Clothoid {
+                    start,
+                    heading,
+                    k0,
+                    k1,
+                    length
+                }
+            ),
+        ]
+    }
+
+    proptest! {
+        #[test]
+        fn local_inverts_position(piece in piece(), t in 0.0..1.0f64, r in -1.75..1.75f64) {
+            let lane = Lane::new(vec![piece], 3.5, 10.0);
+            let s = t * lane.length();
+            let (s2, r2) = lane.local(lane.position(s, r));
+            prop_assert!((s - s2).abs() < 1e-6 && (r - r2).abs() < 1e-6, "({}, {}) -> ({}, {})", s, r, s2, r2);
+        }
+
+        #[test]
+        fn every_lane_of_both_maps_inverts(pick in 0usize..10_000, t in 0.0..1.0f64, r in -1.7..1.7f64) {
+            for map in [maps::urban(), maps::highway()] {
+                let lane = &map.lanes[pick % map.lanes.len()];
+                let s = t * lane.length();
+                let (s2, r2) = lane.local(lane.position(s, r));
+                prop_assert!((s - s2).abs() < 1e-6 && (r - r2).abs() < 1e-6, "{} lane {}: ({}, {}) -> ({}, {})", map.name, pick % map.lanes.len(), s, r, s2, r2);
+            }
+        }
+    }
+}

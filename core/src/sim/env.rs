@@ -330,7 +330,7 @@ impl DrivingEnv {
             0,
             start.pos,
             start.heading,
-            DVec2::new(speed, 0.0).rotate(DVec2::from_angle(start.heading)),
+            DVec2::new(speed, 0.0).rotate(crate::util::unit(start.heading)),
         );
         self.world = Some(WorldState {
             chassis_state: chassis.state,
@@ -356,7 +356,8 @@ impl DrivingEnv {
         let mut bev = Vec::new();
         if self.config.render {
             let renderer = self.assets.renderer(self.config.bev_size)?;
-            let route = world.route.polyline(world.route_state.index, 80);
+            // 1.6 m chords over the 32 m the view can show ahead: curves stay smooth at 0.25 m/px.
+            let route = world.route.polyline(world.route_state.index, 21, 2);
             let others = world.traffic.boxes(&self.assets.map);
             renderer.render(&ego_box(chassis), &route, &others, &mut bev);
         }
@@ -421,7 +422,7 @@ impl DrivingEnv {
 
         let s = &chassis.state;
         let pos = DVec2::new(s.x, s.y);
-        let velocity = DVec2::new(s.vx, s.vy).rotate(DVec2::from_angle(s.yaw));
+        let velocity = DVec2::new(s.vx, s.vy).rotate(crate::util::unit(s.yaw));
         let previous_index = world.route_state.index;
         world.route_state = world.route.track(previous_index, pos, s.yaw, velocity);
         let rs = world.route_state;
@@ -543,7 +544,7 @@ pub fn ego_box(chassis: &Chassis) -> WorldBox {
     let base = &chassis.vehicle().base;
     // The box is centred on the body, not the CoM: shift by the CoM's offset from mid-wheelbase.
     let mid = 0.5 * (chassis.vehicle().lr - chassis.vehicle().lf);
-    let forward = DVec2::from_angle(s.yaw);
+    let forward = crate::util::unit(s.yaw);
     WorldBox {
         center: DVec2::new(s.x, s.y) - forward * mid,
         heading: s.yaw,

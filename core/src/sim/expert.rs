@@ -39,7 +39,7 @@ impl Expert {
         let vehicle = chassis.vehicle();
         let s = chassis.state;
         let v = s.vx.max(0.0);
-        let forward = DVec2::from_angle(s.yaw);
+        let forward = crate::util::unit(s.yaw);
         let pos = DVec2::new(s.x, s.y);
         let wps = &world.route.waypoints;
         let index = world.route_state.index.min(wps.len() - 1);

@@ -13,6 +13,7 @@
 use glam::DVec2;
 
 use super::road::{Lane, LaneId, MapError, Marking, Piece, RoadMap};
+use crate::util::unit;
 use core::f64::consts::{FRAC_PI_2, PI};
 
 /// Lane width (m).
@@ -20,10 +21,6 @@ pub const LANE_WIDTH: f64 = 3.5;
 /// Speed limits (m/s).
 pub const URBAN_SPEED: f64 = 14.0;
 pub const HIGHWAY_SPEED: f64 = 25.0;
-
-fn dir(h: f64) -> DVec2 {
-    DVec2::new(libm::cos(h), libm::sin(h))
-}
 
 fn left_normal(h: f64) -> DVec2 {
     DVec2::new(-libm::sin(h), libm::cos(h))
@@ -217,7 +214,7 @@ pub fn fillet(p0: DVec2, h0: f64, p1: DVec2, h1: f64) -> Vec<Piece> {
             length,
         }];
     }
-    let (d0, d1) = (dir(h0), dir(h1));
+    let (d0, d1) = (unit(h0), unit(h1));
     // Intersection Q = p0 + t·d0 = p1 − u·d1.
     let denom = d0.perp_dot(d1);
     let w = p1 - p0;
@@ -437,7 +434,7 @@ impl Builder {
                 },
             );
             let ids = [radius - 0.5 * LANE_WIDTH, radius + 0.5 * LANE_WIDTH].map(|r| {
-                let start = centre + dir(a0) * r;
+                let start = centre + unit(a0) * r;
                 let mut lane = Lane::new(
                     vec![Piece::Arc {
                         start,
@@ -526,7 +523,7 @@ pub fn urban() -> RoadMap {
                 let (a, c) = (node(i, j), node(i2, j2));
                 let (pa, pc) = (pos(i, j), pos(i2, j2));
                 let h = libm::atan2(pc.y - pa.y, pc.x - pa.x);
-                let start = pa + dir(h) * reach(a);
+                let start = pa + unit(h) * reach(a);
                 let length = (pc - pa).length() - reach(a) - reach(c);
                 let lanes = if arterial(i, j, dj == 0) { 2 } else { 1 };
                 let path = PathBuilder::new(start, h).line(length).build();
@@ -545,7 +542,7 @@ pub fn urban() -> RoadMap {
         let turn = super::chassis::wrap_angle(h1 - h0);
         let radius = 45.0;
         let leg = 120.0 - reach(a) - radius;
-        let path = PathBuilder::new(pa + dir(h0) * reach(a), h0)
+        let path = PathBuilder::new(pa + unit(h0) * reach(a), h0)
             .line(leg)
             .arc(radius, turn)
             .line(leg)
@@ -659,7 +656,7 @@ pub fn highway() -> RoadMap {
     ] {
         let (pa, pc) = (town_pos(a.0, a.1), town_pos(c.0, c.1));
         let h = libm::atan2(pc.y - pa.y, pc.x - pa.x);
-        let path = PathBuilder::new(pa + dir(h) * reach, h)
+        let path = PathBuilder::new(pa + unit(h) * reach, h)
             .line((pc - pa).length() - 2.0 * reach)
             .build();
         b.road(

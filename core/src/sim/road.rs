@@ -10,16 +10,14 @@
 use glam::DVec2;
 use serde::{Deserialize, Serialize};
 
+use crate::util::unit;
+
 /// A pose on a centreline: position (m), heading (rad), curvature (1/m, positive = left).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct CurvePoint {
     pub pos: DVec2,
     pub heading: f64,
     pub curvature: f64,
-}
-
-fn unit(heading: f64) -> DVec2 {
-    DVec2::new(libm::cos(heading), libm::sin(heading))
 }
 
 /// One tangent-continuous piece of a centreline, starting at `start` with `heading`.
@@ -258,7 +256,14 @@ pub struct Lane {
     /// Cumulative arc length at the start of each piece (derived).
     #[serde(skip)]
     starts: Vec<f64>,
+    /// Axis-aligned bounds of each piece's centreline, grown by [`PIECE_BOUNDS_MARGIN`]
+    /// (derived): `local` projects only onto pieces whose bounds hold the point.
+    #[serde(skip)]
+    piece_bounds: Vec<(DVec2, DVec2)>,
 }
+
+/// Margin (m) around a piece's centreline bounds inside which `local` considers it.
+const PIECE_BOUNDS_MARGIN: f64 = 12.0;
 
 impl Lane {
     pub fn new(pieces: Vec<Piece>, width: f64, speed_limit: f64) -> Self {
@@ -276,12 +281,30 @@ impl Lane {
             yield_at_end: false,
             priority: false,
             starts: Vec::new(),
+            piece_bounds: Vec::new(),
         };
         lane.update_starts();
         lane
     }
 
     fn update_starts(&mut self) {
+        self.piece_bounds = self
+            .pieces
+            .iter()
+            .map(|p| {
+                let n = (p.length() / 2.0).ceil().max(1.0) as usize;
+                let (mut lo, mut hi) = (DVec2::splat(f64::MAX), DVec2::splat(f64::MIN));
+                for i in 0..=n {
+                    let q = p.point(p.length() * i as f64 / n as f64).pos;
+                    lo = lo.min(q);
+                    hi = hi.max(q);
+                }
+                (
+                    lo - DVec2::splat(PIECE_BOUNDS_MARGIN),
+                    hi + DVec2::splat(PIECE_BOUNDS_MARGIN),
+                )
+            })
+            .collect();
         let mut s = 0.0;
         self.starts = self
             .pieces
@@ -340,7 +363,15 @@ impl Lane {
         // The piece whose range holds the projection wins; beyond a piece's ends its cost
         // grows with the overshoot, so a closed loop's seam picks the right side.
         let mut best: Option<(f64, f64, f64)> = None;
+        let inside = |i: usize| {
+            let (lo, hi) = self.piece_bounds[i];
+            p.x >= lo.x && p.y >= lo.y && p.x <= hi.x && p.y <= hi.y
+        };
+        let any_inside = (0..self.pieces.len()).any(inside);
         for (i, piece) in self.pieces.iter().enumerate() {
+            if any_inside && !inside(i) {
+                continue;
+            }
             let (u, r) = piece.project(p);
             let overshoot = (-u).max(u - piece.length()).max(0.0);
             let cost = libm::hypot(r, overshoot);

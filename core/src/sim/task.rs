@@ -155,14 +155,20 @@ impl Route {
         self.waypoints.last().map(|w| w.pos).unwrap_or_default()
     }
 
-    /// Polyline of waypoint positions from index `from`, at most `count` of them.
-    pub fn polyline(&self, from: usize, count: usize) -> Vec<DVec2> {
-        self.waypoints
-            .iter()
-            .skip(from)
-            .take(count)
-            .map(|w| w.pos)
-            .collect()
+    /// Polyline of every `stride`-th waypoint position from index `from` on, at most `count`
+    /// of them, always ending with the last waypoint in that range.
+    pub fn polyline(&self, from: usize, count: usize, stride: usize) -> Vec<DVec2> {
+        let last = self.waypoints.len().saturating_sub(1);
+        let from = from.min(last);
+        let end = (from + count.saturating_sub(1) * stride).min(last);
+        let mut points: Vec<DVec2> = (from..=end)
+            .step_by(stride)
+            .map(|i| self.waypoints[i].pos)
+            .collect();
+        if !(end - from).is_multiple_of(stride) {
+            points.push(self.waypoints[end].pos);
+        }
+        points
     }
 }
 

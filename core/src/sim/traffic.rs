@@ -293,6 +293,8 @@ pub struct Traffic {
     pub ego_intent: Option<(LaneId, f64, f64)>,
     #[serde(skip)]
     occupancy: Vec<Vec<Occupant>>,
+    #[serde(skip)]
+    cached_boxes: Vec<WorldBox>,
 }
 
 /// Lanes the ego occupies (for NPCs' leader search), with its arc length on each.
@@ -317,6 +319,7 @@ impl Traffic {
             ego_grant: None,
             ego_intent: None,
             occupancy: Vec::new(),
+            cached_boxes: Vec::new(),
         }
     }
 
@@ -340,8 +343,18 @@ impl Traffic {
         }
     }
 
-    pub fn boxes(&self, map: &RoadMap) -> Vec<WorldBox> {
-        (0..self.npcs.len()).map(|i| self.npc_box(map, i)).collect()
+    /// Every NPC's box: the cache kept in step with `npcs`, or computed when the cache is
+    /// missing (after deserialising).
+    pub fn boxes(&self, map: &RoadMap) -> std::borrow::Cow<'_, [WorldBox]> {
+        if self.cached_boxes.len() == self.npcs.len() {
+            std::borrow::Cow::Borrowed(&self.cached_boxes)
+        } else {
+            std::borrow::Cow::Owned((0..self.npcs.len()).map(|i| self.npc_box(map, i)).collect())
+        }
+    }
+
+    fn refresh_boxes(&mut self, map: &RoadMap) {
+        self.cached_boxes = (0..self.npcs.len()).map(|i| self.npc_box(map, i)).collect();
     }
 
     /// Extends `plan` to three lanes by random successor choice.
@@ -376,7 +389,7 @@ impl Traffic {
         if candidates.is_empty() {
             return false;
         }
-        let boxes = self.boxes(map);
+        let boxes = self.boxes(map).into_owned();
         for _ in 0..20 {
             let k = candidates[self.rng.random_range(0..candidates.len() as u32) as usize];
             let (lane_id, s, pos) = index.spawn_points[k];
@@ -406,6 +419,8 @@ impl Traffic {
             };
             Self::extend_plan(&mut self.rng, map, lane_id, &mut npc.plan);
             self.npcs.push(npc);
+            let new_box = self.npc_box(map, self.npcs.len() - 1);
+            self.cached_boxes.push(new_box);
             return true;
         }
         false
@@ -414,6 +429,7 @@ impl Traffic {
     /// Fills the traffic around a freshly placed ego.
     pub fn populate(&mut self, map: &RoadMap, index: &TrafficIndex, ego: &EgoView) {
         self.npcs.clear();
+        self.cached_boxes.clear();
         for _ in 0..self.config.vehicles {
             self.try_spawn(map, index, ego, 35.0);
         }
@@ -597,8 +613,8 @@ impl Traffic {
     /// point within 40 m.
     pub fn desired_speed(map: &RoadMap, lane: LaneId, s: f64, plan: &[LaneId], factor: f64) -> f64 {
         let mut v0 = map.lanes[lane].speed_limit * factor;
-        for k in 0..=8 {
-            let d = k as f64 * 5.0;
+        for k in 0..=4 {
+            let d = k as f64 * 10.0;
             let (l, s_at) = point_ahead(map, lane, s, plan, d);
             let kappa = map.lanes[l].curvature(s_at).abs();
             if kappa > 1e-4 {
@@ -684,19 +700,24 @@ impl Traffic {
             }
         }
         self.time += dt;
-        self.count_npc_collisions(map);
+        self.refresh_boxes(map);
+        self.count_npc_collisions();
         // Recycle vehicles far from the ego (or stuck at a dead end), then top the count up.
         let ego_pos = ego.bounds.center;
-        let boxes = self.boxes(map);
         let keep: Vec<bool> = (0..n)
             .map(|i| {
                 let npc = &self.npcs[i];
-                (boxes[i].center - ego_pos).length() < self.config.recycle
+                (self.cached_boxes[i].center - ego_pos).length() < self.config.recycle
                     && !(npc.plan.is_empty() && npc.s >= map.lanes[npc.lane].length())
             })
             .collect();
         let mut k = 0;
         self.npcs.retain(|_| {
+            k += 1;
+            keep[k - 1]
+        });
+        let mut k = 0;
+        self.cached_boxes.retain(|_| {
             k += 1;
             keep[k - 1]
         });
@@ -767,8 +788,8 @@ impl Traffic {
         }
     }
 
-    fn count_npc_collisions(&mut self, map: &RoadMap) {
-        let boxes = self.boxes(map);
+    fn count_npc_collisions(&mut self) {
+        let boxes = &self.cached_boxes;
         for a in 0..boxes.len() {
             for b in a + 1..boxes.len() {
                 if boxes_overlap(&boxes[a], &boxes[b]) {
@@ -801,9 +822,10 @@ pub fn point_ahead(
     (l, at.min(map.lanes[l].length()))
 }
 
-/// Separating-axis test of two oriented rectangles, after a bounding-circle broad phase.
+/// Separating-axis test of two oriented rectangles, after a bounding-circle broad phase
+/// (half of length + width bounds each box's circumradius).
 pub fn boxes_overlap(a: &WorldBox, b: &WorldBox) -> bool {
-    let reach = 0.5 * (libm::hypot(a.length, a.width) + libm::hypot(b.length, b.width));
+    let reach = 0.5 * (a.length + a.width + b.length + b.width);
     if (a.center - b.center).length_squared() > reach * reach {
         return false;
     }
