@@ -1,7 +1,6 @@
 //! Traffic models, reward terms, routes, the environment API and its determinism
 //! (issue: driving world).
 
-use dynadreamer_core::sim::bev::WorldBox;
 use dynadreamer_core::sim::env::{
     hash_step, DrivingEnv, EnvConfig, EnvError, ResetOptions, Scenario, VehicleChoice,
 };
@@ -86,15 +85,7 @@ fn overtaking_scene(blockers: bool) -> (Traffic, usize) {
     );
     t.npcs = npcs;
     let c = map.lanes[middle].center(100.0);
-    let ghost = EgoView {
-        bounds: WorldBox {
-            center: c.pos,
-            heading: c.heading,
-            length: 1.0,
-            width: 1.0,
-        },
-        speed: 0.0,
-    };
+    let ghost = EgoView::ghost(c.pos, c.heading);
     for _ in 0..15 {
         t.step(&map, &index, &ghost, &[]);
     }
@@ -370,15 +361,7 @@ fn background_traffic_does_not_crash_into_itself() {
     for map in [maps::urban(), maps::highway()] {
         let index = TrafficIndex::new(&map);
         let c = map.lanes[map.spawn_lanes[3]].center(10.0);
-        let ghost = EgoView {
-            bounds: WorldBox {
-                center: c.pos,
-                heading: c.heading,
-                length: 1.0,
-                width: 1.0,
-            },
-            speed: 0.0,
-        };
+        let ghost = EgoView::ghost(c.pos, c.heading);
         let mut t = Traffic::new(TrafficConfig::default(), 7);
         t.populate(&map, &index, &ghost);
         let steps = 20_000;

@@ -277,6 +277,22 @@ pub struct EgoView {
     pub speed: f64,
 }
 
+impl EgoView {
+    /// A standing point ego: for background traffic alone, where the ego only anchors
+    /// spawning and recycling (pass no ego lanes to `step`, and nothing sees it).
+    pub fn ghost(center: DVec2, heading: f64) -> Self {
+        Self {
+            bounds: WorldBox {
+                center,
+                heading,
+                length: 1.0,
+                width: 1.0,
+            },
+            speed: 0.0,
+        }
+    }
+}
+
 /// Background traffic: vehicles, their RNG, and scratch buffers.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Traffic {
