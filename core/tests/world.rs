@@ -272,15 +272,14 @@ fn same_seed_same_episode() {
 }
 
 /// The world fingerprint; `web/tests/determinism.rs` checks the same golden file in wasm.
-const GOLDEN_WORLD: &str = include_str!("golden/world_urban_seed11.hex");
+const GOLDEN_WORLD: &str = include_str!("golden/world_urban_seed11_500.hex");
 
 #[test]
 fn world_fingerprint_is_the_golden_value() {
-    let mut config = EnvConfig::new(Scenario::Urban);
-    config.render = false;
-    let mut env = DrivingEnv::new(config).unwrap();
-    let (hash, _) = expert_episode(&mut env, 11, &ResetOptions::default());
+    let hash = dynadreamer_core::sim::env::fingerprint(Scenario::Urban, 11, 500).unwrap();
     assert_eq!(hash, GOLDEN_WORLD.trim());
+    let longer = dynadreamer_core::sim::env::fingerprint(Scenario::Urban, 11, 501).unwrap();
+    assert_ne!(longer, hash);
 }
 
 #[test]

@@ -2,10 +2,8 @@
 //! `Result<_, JsError>`; a panic hook reports anything that slips through instead of aborting
 //! silently.
 
-use dynadreamer_core::sim::env::{hash_step, DrivingEnv, EnvConfig, ResetOptions, Scenario};
-use dynadreamer_core::sim::expert::Expert;
+use dynadreamer_core::sim::env::{self, Scenario};
 use dynadreamer_core::sim::{fleet, maneuver};
-use dynadreamer_core::util::TrajectoryHash;
 use wasm_bindgen::prelude::*;
 
 /// Installs the panic hook that forwards panic messages to the JS console.
@@ -28,24 +26,11 @@ pub fn chassis_fingerprint(vehicle: &str, seed: u32, steps: u32) -> Result<Strin
         .map_err(|e| JsError::new(&e.to_string()))
 }
 
-/// The world fingerprint: one expert episode of `scenario` with `seed` (training pool,
-/// randomised, no rendering), hashed over every step's ego state, reward and position.
+/// The world fingerprint: `steps` expert-driven env steps of `scenario` from `seed`
+/// (see `dynadreamer_core::sim::env::fingerprint`), 16 hex digits, identical natively.
 #[wasm_bindgen(js_name = worldFingerprint)]
-pub fn world_fingerprint(scenario: &str, seed: u32) -> Result<String, JsError> {
-    let js = |e: &dyn std::fmt::Display| JsError::new(&e.to_string());
-    let mut config = EnvConfig::new(Scenario::parse(scenario).map_err(|e| js(&e))?);
-    config.render = false;
-    let mut env = DrivingEnv::new(config).map_err(|e| js(&e))?;
-    env.reset(u64::from(seed), &ResetOptions::default())
-        .map_err(|e| js(&e))?;
-    let mut expert = Expert::new();
-    let mut hash = TrajectoryHash::new();
-    loop {
-        let action = expert.act(&mut env);
-        let step = env.step_action(action).map_err(|e| js(&e))?;
-        hash_step(&mut hash, &step);
-        if step.terminated || step.truncated {
-            return Ok(hash.hex());
-        }
-    }
+pub fn world_fingerprint(scenario: &str, seed: u32, steps: u32) -> Result<String, JsError> {
+    let scenario = Scenario::parse(scenario).map_err(|e| JsError::new(&e.to_string()))?;
+    env::fingerprint(scenario, u64::from(seed), steps as usize)
+        .map_err(|e| JsError::new(&e.to_string()))
 }

@@ -22,14 +22,17 @@ fn fleet_has_nineteen_vehicles() {
     assert!(names.iter().any(|n| n == "Microlino") && names.iter().any(|n| n == "Fusorosa"));
 }
 
-const GOLDEN_WORLD: &str = include_str!("../../core/tests/golden/world_urban_seed11.hex");
+const GOLDEN_WORLD: &str = include_str!("../../core/tests/golden/world_urban_seed11_500.hex");
 
 #[wasm_bindgen_test]
 fn world_fingerprint_matches_the_native_golden_value() {
-    assert_eq!(world_fingerprint("urban", 11).unwrap(), GOLDEN_WORLD.trim());
+    assert_eq!(
+        world_fingerprint("urban", 11, 500).unwrap(),
+        GOLDEN_WORLD.trim()
+    );
 }
 
 #[wasm_bindgen_test]
 fn bad_scenario_is_an_error_not_a_panic() {
-    assert!(world_fingerprint("moon", 1).is_err());
+    assert!(world_fingerprint("moon", 1, 10).is_err());
 }
