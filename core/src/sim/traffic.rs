@@ -103,8 +103,8 @@ impl Default for TrafficConfig {
         Self {
             vehicles: 30,
             spawn_min: 45.0,
-            spawn_max: 180.0,
-            recycle: 200.0,
+            spawn_max: 240.0,
+            recycle: 260.0,
         }
     }
 }
@@ -583,7 +583,10 @@ impl Traffic {
                 }
             }
             let room = |l: LaneId| others(l).all(|o| o.s > o.length + 3.0);
-            if !room(next) || !to.successors.iter().all(|&exit| room(exit)) {
+            // A connector that yields at its end holds its vehicle at the yield point, not in
+            // the junction: only its own start needs room.
+            let exits_clear = to.yield_at_end || to.successors.iter().all(|&exit| room(exit));
+            if !room(next) || !exits_clear {
                 return false;
             }
         }
