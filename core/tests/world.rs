@@ -384,3 +384,25 @@ fn background_traffic_does_not_crash_into_itself() {
         );
     }
 }
+
+#[test]
+fn a_batch_steps_together_and_rejects_bad_actions_whole() {
+    use dynadreamer_core::sim::env::EnvBatch;
+    let mut config = EnvConfig::new(Scenario::Highway);
+    config.render = false;
+    let mut batch = EnvBatch::new(config, 3).unwrap();
+    let starts = batch.reset(40, &ResetOptions::default()).unwrap();
+    assert_eq!(starts.len(), 3);
+    assert_ne!(
+        starts[0].1.position, starts[1].1.position,
+        "each env has its own seed"
+    );
+    let steps = batch.step(&[[0.2, 0.0]; 3]).unwrap();
+    assert!(steps.iter().all(|s| s.info.step == 1));
+    let err = batch
+        .step(&[[0.2, 0.0], [f64::NAN, 0.0], [0.2, 0.0]])
+        .unwrap_err();
+    assert!(err.to_string().contains("a_acc"));
+    // The first environment did not step either.
+    assert!(batch.envs.iter().all(|e| e.world().unwrap().step == 1));
+}
