@@ -434,7 +434,10 @@ impl DrivingEnv {
             .boxes(map)
             .iter()
             .any(|b| traffic::boxes_overlap(&ego_bounds, b));
-        let off_road = !map.on_road(pos);
+        let out_of_lane =
+            rs.lateral_deviation.abs() > self.config.max_lateral_deviation || !map.on_road(pos);
+        // Arrival counts only for an episode that did not end another way on the same step.
+        let goal_reached = goal_reached && !collision && !out_of_lane;
         let input = RewardInput {
             v_parallel: rs.v_parallel,
             v_perpendicular: rs.v_perpendicular,
@@ -445,12 +448,12 @@ impl DrivingEnv {
             yaw_accel: ego.yaw_accel,
             speed: ego.speed(),
             collision,
-            goal_reached: goal_reached && !collision,
+            goal_reached,
         };
         let terms = reward(&self.config.reward, &input);
         let end = if collision {
             Some(EndEvent::Collision)
-        } else if rs.lateral_deviation.abs() > self.config.max_lateral_deviation || off_road {
+        } else if out_of_lane {
             Some(EndEvent::OutOfLane)
         } else if goal_reached {
             Some(EndEvent::Arrival)
