@@ -488,6 +488,13 @@ impl DrivingEnv {
         }
     }
 
+    /// Records the junction lane the ego's driver is waiting to enter, and since when.
+    pub fn set_ego_waiting(&mut self, request: Option<(super::road::LaneId, f64)>) {
+        if let Some(world) = self.world.as_mut() {
+            world.traffic.ego_waiting = request;
+        }
+    }
+
     /// The whole dynamic world, for `restore`.
     pub fn snapshot(&self) -> Option<WorldState> {
         self.world.clone()

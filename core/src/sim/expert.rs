@@ -111,6 +111,7 @@ impl Expert {
             self.granted = None;
         }
         let mut grant = None;
+        let mut waiting = None;
         if let Some((&next, stop)) = plan
             .first()
             .and_then(|n| Some((n, assets.index.stop_point(map, lane, lane_s, *n)?)))
@@ -122,6 +123,7 @@ impl Expert {
                     grant = Some(next);
                     self.waiting_since = None;
                 } else {
+                    waiting = Some((next, since));
                     accel = accel.min(idm_accel(
                         v,
                         v0,
@@ -140,6 +142,7 @@ impl Expert {
             force / chassis.brake_force_limit()
         };
         env.set_ego_grant(self.granted);
+        env.set_ego_waiting(waiting);
         Action::clamped(acc, steer)
     }
 }

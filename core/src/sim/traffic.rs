@@ -307,6 +307,9 @@ pub struct Traffic {
     /// The ego's next lane on its route, the distance to it (m) and the ego's speed: traffic
     /// without right of way gives way to an ego arriving on a priority connector.
     pub ego_intent: Option<(LaneId, f64, f64)>,
+    /// The junction lane the ego's driver is waiting to enter and since when (s): traffic
+    /// without right of way lets an ego that waited longer go first (set by the expert).
+    pub ego_waiting: Option<(LaneId, f64)>,
     #[serde(skip)]
     occupancy: Vec<Vec<Occupant>>,
     #[serde(skip)]
@@ -334,6 +337,7 @@ impl Traffic {
             npc_collisions: 0,
             ego_grant: None,
             ego_intent: None,
+            ego_waiting: None,
             occupancy: Vec::new(),
             cached_boxes: Vec::new(),
         }
@@ -569,6 +573,11 @@ impl Traffic {
                         .waiting_since
                         .is_some_and(|t| t < since || (t == since && me.is_none_or(|m| i < m)));
                     if arriving || (!conflict_has_priority && earlier) {
+                        return false;
+                    }
+                }
+                if let (Some(_), Some((wanted, t))) = (me, self.ego_waiting) {
+                    if wanted == c && !to.priority && !conflict_has_priority && t < since {
                         return false;
                     }
                 }
