@@ -9,7 +9,7 @@ use glam::DVec2;
 use super::chassis::Action;
 use super::env::DrivingEnv;
 use super::road::LaneId;
-use super::traffic::{admission_distance, idm_accel, Traffic};
+use super::traffic::{admission_distance, idm_accel, Asker, Traffic};
 
 /// Lateral acceleration the expert accepts in curves (m/s²), before the friction cap.
 pub const EXPERT_LATERAL_ACCEL: f64 = 3.0;
@@ -119,7 +119,17 @@ impl Expert {
             let to_end = stop - lane_s;
             if self.granted != Some(next) && to_end < admission_distance(v) + 0.5 * own_length {
                 let since = *self.waiting_since.get_or_insert(traffic.time);
-                if traffic.may_enter(map, &assets.index, lane, next, None, since) {
+                if traffic.may_enter(
+                    map,
+                    &assets.index,
+                    lane,
+                    next,
+                    Asker {
+                        npc: None,
+                        length: own_length,
+                        since,
+                    },
+                ) {
                     grant = Some(next);
                     self.waiting_since = None;
                 } else {

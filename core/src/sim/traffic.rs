@@ -43,6 +43,8 @@ pub const CURVE_LATERAL_ACCEL: f64 = 2.5;
 pub const LOOKAHEAD: f64 = 80.0;
 /// Lateral speed of a lane change (m/s).
 pub const LANE_CHANGE_RATE: f64 = 1.2;
+/// Distance (m) of a junction's stop line before the end of the approach lane.
+pub const STOP_LINE_SETBACK: f64 = 3.0;
 /// Gap (s) a yielding vehicle needs before the priority traffic reaches the merge.
 pub const MERGE_TIME_GAP: f64 = 4.0;
 /// Gap (s) a vehicle without right of way needs before priority traffic reaches the junction.
@@ -143,12 +145,35 @@ pub struct Occupant {
     pub npc: Option<usize>,
 }
 
+/// Vehicles longer than this (m) sweep a wider path through junctions (buses, trucks).
+pub const LONG_VEHICLE: f64 = 7.0;
+
+/// Two junction lanes whose paths come close. A vehicle on `lane` has cleared the conflict
+/// once past `clear` (arc length on `lane`, m): `clear_car` when both vehicles are cars
+/// (centrelines within 3.2 m; `None` when only long vehicles conflict), `clear_wide` when one
+/// is a long vehicle (centrelines within 4.8 m).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Conflict {
+    pub lane: LaneId,
+    pub clear_car: Option<f64>,
+    pub clear_wide: f64,
+}
+
+impl Conflict {
+    fn clear(&self, long: bool) -> Option<f64> {
+        if long {
+            Some(self.clear_wide)
+        } else {
+            self.clear_car
+        }
+    }
+}
+
 /// Per-map data traffic derives once: junction conflicts and spawn points.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct TrafficIndex {
-    /// For each lane: the junction lanes it conflicts with (empty for ordinary lanes), each with
-    /// the arc length on that lane past which a vehicle there has cleared the conflict (m).
-    pub conflicts: Vec<Vec<(LaneId, f64)>>,
+    /// For each lane: the junction lanes it conflicts with (empty for ordinary lanes).
+    pub conflicts: Vec<Vec<Conflict>>,
     /// Candidate spawn points every 5 m along every ordinary lane: (lane, s, position).
     pub spawn_points: Vec<(LaneId, f64, DVec2)>,
     /// For lanes that yield at their end: the arc length where they first come within reach
@@ -196,19 +221,23 @@ impl TrafficIndex {
                 }
                 let merge = la.successors.iter().any(|s| lb.successors.contains(s));
                 // Last sample of b within reach of a's path: b has cleared the conflict after it.
-                let reach = 3.2 * 3.2;
-                let last_close = samples[b].iter().rposition(|q| {
-                    samples[a]
-                        .iter()
-                        .any(|p| (*p - *q).length_squared() < reach)
-                });
-                let clear = if merge {
-                    Some(lb.length() + 3.0)
-                } else {
+                let clear_within = |reach: f64| {
+                    if merge {
+                        return Some(lb.length() + 3.0);
+                    }
+                    let last_close = samples[b].iter().rposition(|q| {
+                        samples[a]
+                            .iter()
+                            .any(|p| (*p - *q).length_squared() < reach * reach)
+                    });
                     last_close.map(|k| lb.length() * k as f64 / (samples[b].len() - 1) as f64 + 3.0)
                 };
-                if let Some(clear) = clear {
-                    conflicts[a].push((b, clear));
+                if let Some(clear_wide) = clear_within(4.8) {
+                    conflicts[a].push(Conflict {
+                        lane: b,
+                        clear_car: clear_within(3.2),
+                        clear_wide,
+                    });
                 }
             }
         }
@@ -260,7 +289,8 @@ impl TrafficIndex {
     pub fn stop_point(&self, map: &RoadMap, lane: LaneId, s: f64, next: LaneId) -> Option<f64> {
         let (from, to) = (&map.lanes[lane], &map.lanes[next]);
         if to.junction.is_some() && from.junction.is_none() {
-            Some(from.length())
+            // Stop lines sit back from the junction so turning long vehicles can sweep past.
+            Some((from.length() - STOP_LINE_SETBACK).max(s.min(from.length())))
         } else if from.yield_at_end {
             // Past the point without permission (entered the lane beyond it): stop where it is.
             self.yield_point[lane].map(|p| p.max(s - 0.1))
@@ -268,6 +298,15 @@ impl TrafficIndex {
             None
         }
     }
+}
+
+/// Who asks to enter a junction lane: an NPC (by index) or the ego (`npc: None`), its body
+/// length (m), and since when it has waited (s; now, if it is not waiting).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Asker {
+    pub npc: Option<usize>,
+    pub length: f64,
+    pub since: f64,
 }
 
 /// The ego as traffic sees it.
@@ -310,6 +349,8 @@ pub struct Traffic {
     /// The junction lane the ego's driver is waiting to enter and since when (s): traffic
     /// without right of way lets an ego that waited longer go first (set by the expert).
     pub ego_waiting: Option<(LaneId, f64)>,
+    /// Length of the ego's body (m), as of the last step.
+    pub ego_length: f64,
     #[serde(skip)]
     occupancy: Vec<Vec<Occupant>>,
     #[serde(skip)]
@@ -338,6 +379,7 @@ impl Traffic {
             ego_grant: None,
             ego_intent: None,
             ego_waiting: None,
+            ego_length: 0.0,
             occupancy: Vec::new(),
             cached_boxes: Vec::new(),
         }
@@ -530,28 +572,47 @@ impl Traffic {
 
     /// Whether a vehicle at the end of `lane` may go on into `next` now: junction admission
     /// (no vehicle on or granted a conflicting connector, room at the exit) and, for lanes
-    /// that yield at their end, a gap in the priority traffic. `me` is the asking NPC, `None`
-    /// for the ego; `since` is when it started waiting (now, if it is not waiting): anyone who
-    /// has waited longer for a conflicting connector goes first.
+    /// that yield at their end, a gap in the priority traffic. Anyone who has waited longer
+    /// than the asker for a conflicting connector goes first.
     pub fn may_enter(
         &self,
         map: &RoadMap,
         index: &TrafficIndex,
         lane: LaneId,
         next: LaneId,
-        me: Option<usize>,
-        since: f64,
+        asker: Asker,
     ) -> bool {
+        let Asker {
+            npc: me,
+            length: my_length,
+            since,
+        } = asker;
         let from = &map.lanes[lane];
         let to = &map.lanes[next];
         let others = |l: LaneId| self.occupants(l).iter().filter(move |o| o.npc != me);
         if to.junction.is_some() && from.junction.is_none() {
-            for &(c, clear) in &index.conflicts[next] {
-                if others(c).any(|o| o.s < clear + 0.5 * o.length) {
+            let i_am_long = my_length > LONG_VEHICLE;
+            for conflict in &index.conflicts[next] {
+                let c = conflict.lane;
+                let in_the_way = |o: &Occupant| {
+                    let long = i_am_long || o.length > LONG_VEHICLE;
+                    conflict
+                        .clear(long)
+                        .is_some_and(|clear| o.s < clear + 0.5 * o.length)
+                };
+                if others(c).any(in_the_way) {
                     return false;
                 }
-                if me.is_some() && self.ego_grant == Some(c) {
+                let ego_long = self.ego_length > LONG_VEHICLE;
+                if me.is_some()
+                    && self.ego_grant == Some(c)
+                    && conflict.clear(i_am_long || ego_long).is_some()
+                {
                     return false;
+                }
+                // Grants and queues below are between cars unless the asker is long.
+                if conflict.clear(i_am_long).is_none() {
+                    continue;
                 }
                 let conflict_has_priority = map.lanes[c].priority;
                 for (i, n) in self.npcs.iter().enumerate() {
@@ -662,6 +723,7 @@ impl Traffic {
         ego_lanes: &[(LaneId, f64)],
     ) {
         let dt = STEP_DT;
+        self.ego_length = ego.bounds.length;
         self.build_occupancy(map, ego, ego_lanes);
         let n = self.npcs.len();
         let mut order: Vec<usize> = (0..n).collect();
@@ -686,7 +748,17 @@ impl Traffic {
                 let to_end = stop - npc.s;
                 if !npc.granted && to_end < admission_distance(v) + 0.5 * npc.length {
                     let since = npc.waiting_since.unwrap_or(self.time);
-                    if self.may_enter(map, index, npc.lane, next, Some(i), since) {
+                    if self.may_enter(
+                        map,
+                        index,
+                        npc.lane,
+                        next,
+                        Asker {
+                            npc: Some(i),
+                            length: npc.length,
+                            since,
+                        },
+                    ) {
                         let npc = &mut self.npcs[i];
                         npc.granted = true;
                         npc.waiting_since = None;
