@@ -172,19 +172,6 @@ impl RoadRaster {
         self.cells[self.tiled_index(x, y)]
     }
 
-    /// Class at world point `p` (off-road outside the grid).
-    pub fn class_at(&self, p: DVec2) -> u8 {
-        let c = (p - self.origin) / self.resolution;
-        if c.x < 0.0 || c.y < 0.0 {
-            return OFF_ROAD;
-        }
-        let (x, y) = (c.x as usize, c.y as usize);
-        if x >= self.width || y >= self.height {
-            return OFF_ROAD;
-        }
-        self.cell(x, y)
-    }
-
     /// The whole map as an RGB image, north up (for `dynadreamer map`).
     pub fn to_rgb(&self) -> Vec<u8> {
         let mut rgb = vec![0u8; self.width * self.height * 3];
@@ -249,11 +236,6 @@ impl BevRenderer {
             resolution,
             raster: RoadRaster::build(map, resolution),
         }
-    }
-
-    /// World point → pixel coordinates (x right, y down) for an ego at `ego` with `heading`.
-    pub fn to_pixel(&self, ego: DVec2, heading: f64, p: DVec2) -> DVec2 {
-        Frame::new(self, ego, heading).pixel(p)
     }
 
     /// Renders one RGB frame (size × size × 3, row-major, top row = farthest ahead) into `out`.

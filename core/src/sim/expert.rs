@@ -9,7 +9,7 @@ use glam::DVec2;
 use super::chassis::Action;
 use super::env::DrivingEnv;
 use super::road::LaneId;
-use super::traffic::{admission_distance, idm_accel, Asker, Traffic};
+use super::traffic::{admission_distance, approach_speed, idm_accel, Asker, Traffic};
 
 /// Lateral acceleration the expert accepts in curves (m/s²), before the friction cap.
 pub const EXPERT_LATERAL_ACCEL: f64 = 3.0;
@@ -76,13 +76,13 @@ impl Expert {
             let distance = (k - index) as f64 * super::task::WAYPOINT_SPACING;
             if kappa > 1e-3 {
                 let v_curve = libm::sqrt(a_lat / kappa);
-                v0 = v0.min(libm::sqrt(v_curve * v_curve + 2.0 * 2.0 * distance));
+                v0 = v0.min(approach_speed(v_curve, distance));
             }
             k += step;
         }
         // Slow to a stop at the destination.
         let to_goal = (wps.len() - 1 - index) as f64 * super::task::WAYPOINT_SPACING;
-        v0 = v0.min(libm::sqrt(2.0 * 2.0 * to_goal) + 2.0);
+        v0 = v0.min(approach_speed(0.0, to_goal) + 2.0);
 
         // Leader on the route lanes ahead.
         let lane = wps[index].lane;

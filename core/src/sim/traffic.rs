@@ -50,6 +50,15 @@ pub const MERGE_TIME_GAP: f64 = 4.0;
 /// Gap (s) a vehicle without right of way needs before priority traffic reaches the junction.
 pub const JUNCTION_TIME_GAP: f64 = 2.5;
 
+/// Deceleration (m/s²) drivers plan with when slowing for curves ahead and stops.
+pub const COMFORT_DECEL: f64 = 2.0;
+
+/// Highest speed (m/s) from which a driver can slow at [`COMFORT_DECEL`] to `target` within
+/// `distance` m: √(target² + 2·b·d).
+pub fn approach_speed(target: f64, distance: f64) -> f64 {
+    libm::sqrt(target * target + 2.0 * COMFORT_DECEL * distance)
+}
+
 /// Distance (m) before a guarded lane end at which a vehicle at speed `v` asks to go on: the
 /// braking distance at 3.5 m/s² plus 3 m, so grants are held no longer than needed.
 pub fn admission_distance(v: f64) -> f64 {
@@ -698,7 +707,7 @@ impl Traffic {
     }
 
     /// Desired speed at (lane, s) looking along `plan`: the driver's share of the speed limit,
-    /// capped so that it can slow comfortably (2 m/s²) to the curve speed √(a_lat/κ) of every
+    /// capped so that it can slow at [`COMFORT_DECEL`] to the curve speed √(a_lat/κ) of every
     /// point within 40 m.
     pub fn desired_speed(map: &RoadMap, lane: LaneId, s: f64, plan: &[LaneId], factor: f64) -> f64 {
         let mut v0 = map.lanes[lane].speed_limit * factor;
@@ -708,7 +717,7 @@ impl Traffic {
             let kappa = map.lanes[l].curvature(s_at).abs();
             if kappa > 1e-4 {
                 let v_curve = libm::sqrt(CURVE_LATERAL_ACCEL / kappa);
-                v0 = v0.min(libm::sqrt(v_curve * v_curve + 2.0 * 2.0 * d));
+                v0 = v0.min(approach_speed(v_curve, d));
             }
         }
         v0
