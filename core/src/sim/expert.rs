@@ -98,9 +98,26 @@ impl Expert {
         }
         let traffic: &Traffic = &world.traffic;
         let own_length = vehicle.base.length;
-        let leader = traffic
-            .leader(map, lane, lane_s, &plan, None)
-            .map(|(d, o)| (d - 0.5 * (own_length + o.length), o.speed));
+        // During a route lane change the leader may be on either lane: the one on the target
+        // lane is found from the ego's projection onto it, not through the lane graph.
+        let here = &map.lanes[lane];
+        let change_to = plan
+            .first()
+            .copied()
+            .filter(|&n| here.left == Some(n) || here.right == Some(n));
+        let leader = match change_to {
+            Some(to) => {
+                let (s_to, _) = map.lanes[to].local(pos);
+                let current = traffic.leader(map, lane, lane_s, &[], None);
+                let target = traffic.leader(map, to, s_to, &plan[1..], None);
+                [current, target]
+                    .into_iter()
+                    .flatten()
+                    .min_by(|a, b| a.0.total_cmp(&b.0))
+            }
+            None => traffic.leader(map, lane, lane_s, &plan, None),
+        }
+        .map(|(d, o)| (d - 0.5 * (own_length + o.length), o.speed));
         let mut accel = idm_accel(v, v0, leader);
 
         // Junction admission and merge yielding, as the traffic does it.

@@ -49,6 +49,9 @@ pub const STOP_LINE_SETBACK: f64 = 3.0;
 pub const MERGE_TIME_GAP: f64 = 4.0;
 /// Gap (s) a vehicle without right of way needs before priority traffic reaches the junction.
 pub const JUNCTION_TIME_GAP: f64 = 2.5;
+/// Wait (s) at a junction after which a vehicle without right of way is let in: priority
+/// traffic that can still stop gives way to it, so no one waits forever behind a busy stream.
+pub const JUNCTION_PATIENCE: f64 = 8.0;
 
 /// Deceleration (m/s²) drivers plan with when slowing for curves ahead and stops.
 pub const COMFORT_DECEL: f64 = 2.0;
@@ -599,6 +602,7 @@ impl Traffic {
         let from = &map.lanes[lane];
         let to = &map.lanes[next];
         let others = |l: LaneId| self.occupants(l).iter().filter(move |o| o.npc != me);
+        let impatient = |t: f64| self.time - t > JUNCTION_PATIENCE;
         if to.junction.is_some() && from.junction.is_none() {
             let i_am_long = my_length > LONG_VEHICLE;
             for conflict in &index.conflicts[next] {
@@ -619,11 +623,22 @@ impl Traffic {
                 {
                     return false;
                 }
+                let conflict_has_priority = map.lanes[c].priority;
+                // A waiting ego counts with its own (wider, if long) conflict set.
+                if let (Some(_), Some((wanted, t))) = (me, self.ego_waiting) {
+                    let would_yield = !to.priority && !conflict_has_priority;
+                    if wanted == c
+                        && t < since
+                        && (would_yield || impatient(t))
+                        && conflict.clear(i_am_long || ego_long).is_some()
+                    {
+                        return false;
+                    }
+                }
                 // Grants and queues below are between cars unless the asker is long.
                 if conflict.clear(i_am_long).is_none() {
                     continue;
                 }
-                let conflict_has_priority = map.lanes[c].priority;
                 for (i, n) in self.npcs.iter().enumerate() {
                     if Some(i) == me || n.plan.first() != Some(&c) {
                         continue;
@@ -631,23 +646,26 @@ impl Traffic {
                     if n.granted {
                         return false;
                     }
+                    if n.waiting_since.is_some_and(|t| impatient(t) && t < since) {
+                        return false;
+                    }
                     if to.priority {
                         continue;
                     }
                     // Without right of way: give way to priority traffic arriving within a
-                    // time gap, and to anyone who has waited longer.
+                    // time gap (after the patience runs out, only to traffic that could no
+                    // longer stop), and to anyone who has waited longer.
                     let to_end = map.lanes[n.lane].length() - n.s;
-                    let arriving =
-                        conflict_has_priority && to_end < JUNCTION_TIME_GAP * n.speed + 5.0;
+                    let window = if impatient(since) {
+                        n.speed * n.speed / (2.0 * COMFORT_DECEL) + 0.5 * n.length + 3.0
+                    } else {
+                        JUNCTION_TIME_GAP * n.speed + 5.0
+                    };
+                    let arriving = conflict_has_priority && to_end < window;
                     let earlier = n
                         .waiting_since
                         .is_some_and(|t| t < since || (t == since && me.is_none_or(|m| i < m)));
                     if arriving || (!conflict_has_priority && earlier) {
-                        return false;
-                    }
-                }
-                if let (Some(_), Some((wanted, t))) = (me, self.ego_waiting) {
-                    if wanted == c && !to.priority && !conflict_has_priority && t < since {
                         return false;
                     }
                 }
