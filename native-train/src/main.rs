@@ -70,6 +70,11 @@ enum Command {
         #[command(subcommand)]
         what: BenchCommand,
     },
+    /// The ego-dynamics encoder-decoder: collect data, train, evaluate.
+    Egodyn {
+        #[command(subcommand)]
+        what: EgodynCommand,
+    },
     /// Draw a whole map (lanes, markings, directions, spawn points) as a PNG.
     Map {
         /// urban | highway
@@ -77,6 +82,54 @@ enum Command {
         scenario: String,
         #[arg(long)]
         png: String,
+    },
+}
+
+#[derive(Subcommand)]
+enum EgodynCommand {
+    /// Log expert driving with exploratory noise: FILE (training pool, both maps) plus
+    /// FILE.eval (training pool, other seeds) and FILE.zero-shot (Fusorosa, Microlino).
+    Collect {
+        #[arg(long, default_value_t = 400)]
+        episodes: usize,
+        #[arg(long)]
+        out: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Train the module; writes weights.safetensors, metrics.jsonl and run.json into DIR.
+    Train {
+        #[arg(long)]
+        data: String,
+        /// full | no-ode | single-step
+        #[arg(long, default_value = "full")]
+        variant: String,
+        /// paper | cpu | smoke
+        #[arg(long, default_value = "cpu")]
+        preset: String,
+        /// Override the preset's number of updates.
+        #[arg(long)]
+        updates: Option<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: String,
+    },
+    /// Identification and prediction metrics on the held-out and zero-shot files.
+    Eval {
+        #[arg(long)]
+        weights: String,
+        /// The training file the evaluation files sit next to (default: the run's).
+        #[arg(long)]
+        data: Option<String>,
+        #[arg(long)]
+        json: bool,
+        /// Write θ̂ over one zero-shot episode as CSV.
+        #[arg(long)]
+        trace: Option<String>,
+        /// Vehicle of the trace episode.
+        #[arg(long, default_value = "Microlino")]
+        trace_vehicle: String,
     },
 }
 
@@ -204,6 +257,7 @@ fn main() -> Result<()> {
                 );
             }
         }
+        Command::Egodyn { what } => egodyn(what)?,
         Command::Map { scenario, png } => {
             let (w, h, rgb) = world_cmd::draw_map(&scenario)?;
             world_cmd::write_png(&png, w, h, &rgb)?;
@@ -211,6 +265,72 @@ fn main() -> Result<()> {
                 "{scenario}: {w} × {h} px at {} m/px written to {png}",
                 world_cmd::MAP_RESOLUTION
             );
+        }
+    }
+    Ok(())
+}
+
+fn egodyn(what: EgodynCommand) -> Result<()> {
+    use dynadreamer_core::egodyn::Variant;
+    use dynadreamer_train::egodyn_cmd;
+    use std::path::Path;
+    match what {
+        EgodynCommand::Collect {
+            episodes,
+            out,
+            seed,
+        } => {
+            let report = egodyn_cmd::collect_cmd(episodes, Path::new(&out), seed)?;
+            for (path, episodes, steps) in &report.files {
+                println!("{path}: {episodes} episodes, {steps} steps");
+            }
+            println!("collected in {:.1} s", report.seconds);
+        }
+        EgodynCommand::Train {
+            data,
+            variant,
+            preset,
+            updates,
+            seed,
+            out,
+        } => {
+            let variant = Variant::parse(&variant).map_err(anyhow::Error::msg)?;
+            let info = egodyn_cmd::train_cmd(
+                Path::new(&data),
+                variant,
+                &preset,
+                updates,
+                seed,
+                Path::new(&out),
+            )?;
+            println!(
+                "trained {} for {} updates in {:.1} s: L_aux {:.4}, L_param {:.4}; weights in {out}",
+                info.config.variant.name(),
+                info.config.updates,
+                info.seconds,
+                info.final_aux,
+                info.final_param
+            );
+        }
+        EgodynCommand::Eval {
+            weights,
+            data,
+            json,
+            trace,
+            trace_vehicle,
+        } => {
+            let data = data.as_deref().map(Path::new);
+            if let Some(file) = trace {
+                let csv = egodyn_cmd::trace_csv(Path::new(&weights), data, &trace_vehicle)?;
+                std::fs::write(&file, csv)?;
+                eprintln!("θ̂ trace of {trace_vehicle} written to {file}");
+            }
+            let report = egodyn_cmd::eval_cmd(Path::new(&weights), data)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", egodyn_cmd::format_eval(&report));
+            }
         }
     }
     Ok(())

@@ -1,0 +1,341 @@
+//! Logged ego driving for the ego-dynamics module: per step the ego state x_t, the executed
+//! action a_t and the collision mask, per episode θ*, vehicle and scenario; as safetensors
+//! bytes (the caller writes files). Collected with the expert plus exploratory steering and
+//! throttle noise (Ornstein-Uhlenbeck, so excitation persists over seconds), alternating urban
+//! and highway episodes.
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Result, Tensor};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::loss::Batch;
+use super::{ACTION_DIM, STATE_DIM, THETA_DIM};
+use crate::sim::env::{DrivingEnv, EnvConfig, EnvError, ResetOptions, Scenario, VehicleChoice};
+use crate::sim::expert::Expert;
+use crate::sim::task::EndEvent;
+use crate::util::uniform;
+
+/// One episode's slice of the dataset.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeInfo {
+    pub start: usize,
+    pub len: usize,
+    pub theta: [f32; THETA_DIM],
+    pub vehicle: String,
+    pub scenario: String,
+}
+
+/// Logged driving: `states[i]` = x_i, `actions[i]` = the action executed at step i (zeros at an
+/// episode's last state), `valid[i]` = 0 for a state at or after a collision.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Dataset {
+    pub states: Vec<[f32; STATE_DIM]>,
+    pub actions: Vec<[f32; ACTION_DIM]>,
+    pub valid: Vec<u8>,
+    pub episodes: Vec<EpisodeInfo>,
+    episode_of: Vec<u32>,
+}
+
+/// Exploration noise of the collecting driver.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Exploration {
+    /// Stationary standard deviation of the added steering and throttle noise.
+    pub steer_std: f64,
+    pub throttle_std: f64,
+    /// Correlation time of the noise (s).
+    pub correlation_time: f64,
+}
+
+impl Default for Exploration {
+    fn default() -> Self {
+        Self {
+            steer_std: 0.12,
+            throttle_std: 0.3,
+            correlation_time: 0.25,
+        }
+    }
+}
+
+/// A standard normal sample (Box-Muller from our own uniform stream).
+fn normal(rng: &mut ChaCha8Rng) -> f64 {
+    let u1 = uniform(rng, f64::MIN_POSITIVE, 1.0);
+    let u2 = uniform(rng, 0.0, 1.0);
+    libm::sqrt(-2.0 * libm::log(u1)) * libm::cos(std::f64::consts::TAU * u2)
+}
+
+/// Drives `episodes` episodes (seeds `seed`, `seed + 1`, …; even ones urban, odd ones highway)
+/// with the expert plus exploration noise; `on_episode` sees each finished episode index.
+pub fn collect(
+    vehicle: &VehicleChoice,
+    episodes: usize,
+    seed: u64,
+    exploration: Exploration,
+    mut on_episode: impl FnMut(usize),
+) -> std::result::Result<Dataset, EnvError> {
+    let mut envs = Vec::new();
+    for scenario in [Scenario::Urban, Scenario::Highway] {
+        let mut config = EnvConfig::new(scenario);
+        config.render = false;
+        envs.push(DrivingEnv::new(config)?);
+    }
+    let options = ResetOptions {
+        vehicle: vehicle.clone(),
+        randomise: true,
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe90d_11a5);
+    let keep = libm::exp(-crate::sim::chassis::STEP_DT / exploration.correlation_time);
+    let drive = libm::sqrt(1.0 - keep * keep);
+    let mut data = Dataset::default();
+    for episode in 0..episodes {
+        let env = &mut envs[episode % 2];
+        let (_obs, info) = env.reset(seed + episode as u64, &options)?;
+        let mut expert = Expert::new();
+        let start = data.states.len();
+        let mut state = info.ego.to_array().map(|x| x as f32);
+        let mut noise = [0.0f64; 2];
+        loop {
+            let a = expert.act(env);
+            noise[0] = keep * noise[0] + drive * exploration.throttle_std * normal(&mut rng);
+            noise[1] = keep * noise[1] + drive * exploration.steer_std * normal(&mut rng);
+            let action = [
+                (a.acc() + noise[0]).clamp(-1.0, 1.0),
+                (a.steer() + noise[1]).clamp(-1.0, 1.0),
+            ];
+            let step = env.step(action)?;
+            data.states.push(state);
+            data.actions.push(action.map(|x| x as f32));
+            data.valid.push(1);
+            state = step.info.ego.to_array().map(|x| x as f32);
+            if let Some(end) = step.info.end {
+                data.states.push(state);
+                data.actions.push([0.0; ACTION_DIM]);
+                data.valid.push(u8::from(end != EndEvent::Collision));
+                data.episodes.push(EpisodeInfo {
+                    start,
+                    len: data.states.len() - start,
+                    theta: super::theta_f32(&info.theta),
+                    vehicle: info.vehicle.clone(),
+                    scenario: env.config.scenario.name().to_string(),
+                });
+                break;
+            }
+        }
+        on_episode(episode);
+    }
+    data.index();
+    Ok(data)
+}
+
+fn data_error(message: String) -> candle_core::Error {
+    candle_core::Error::Msg(format!("ego-dynamics data: {message}"))
+}
+
+impl Dataset {
+    fn index(&mut self) {
+        self.episode_of = vec![0; self.states.len()];
+        for (e, ep) in self.episodes.iter().enumerate() {
+            for i in ep.start..ep.start + ep.len {
+                self.episode_of[i] = e as u32;
+            }
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.states.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.states.is_empty()
+    }
+
+    /// The episode a step belongs to.
+    pub fn episode(&self, i: usize) -> &EpisodeInfo {
+        &self.episodes[self.episode_of[i] as usize]
+    }
+
+    /// As safetensors bytes: tensors `state` (N, 6), `action` (N, 2), `valid` (N), `episode`
+    /// (E, 2) = (start, len), `theta` (E, 7); vehicles and scenarios as metadata.
+    pub fn to_safetensors(&self) -> Result<Vec<u8>> {
+        let cpu = Device::Cpu;
+        let n = self.states.len();
+        let e = self.episodes.len();
+        let state = Tensor::from_vec(self.states.concat(), (n, STATE_DIM), &cpu)?;
+        let action = Tensor::from_vec(self.actions.concat(), (n, ACTION_DIM), &cpu)?;
+        let valid = Tensor::from_vec(self.valid.clone(), n, &cpu)?;
+        let spans: Vec<i64> = self
+            .episodes
+            .iter()
+            .flat_map(|ep| [ep.start as i64, ep.len as i64])
+            .collect();
+        let episode = Tensor::from_vec(spans, (e, 2), &cpu)?;
+        let theta: Vec<f32> = self.episodes.iter().flat_map(|ep| ep.theta).collect();
+        let theta = Tensor::from_vec(theta, (e, THETA_DIM), &cpu)?;
+        let join = |f: &dyn Fn(&EpisodeInfo) -> &str| {
+            self.episodes.iter().map(f).collect::<Vec<_>>().join(",")
+        };
+        let metadata = HashMap::from([
+            ("vehicles".to_string(), join(&|ep| ep.vehicle.as_str())),
+            ("scenarios".to_string(), join(&|ep| ep.scenario.as_str())),
+        ]);
+        let tensors = [
+            ("state", &state),
+            ("action", &action),
+            ("valid", &valid),
+            ("episode", &episode),
+            ("theta", &theta),
+        ];
+        safetensors::serialize(tensors, Some(metadata)).map_err(|e| data_error(e.to_string()))
+    }
+
+    /// Reads [`Dataset::to_safetensors`] bytes; any inconsistency is an error naming it.
+    pub fn from_safetensors(bytes: &[u8]) -> Result<Self> {
+        let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
+            .map_err(|e| data_error(format!("unreadable file ({e})")))?;
+        let meta = meta.metadata().clone().unwrap_or_default();
+        let tensors = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)?;
+        let get = |name: &str| {
+            tensors
+                .get(name)
+                .ok_or_else(|| data_error(format!("missing tensor `{name}`")))
+        };
+        let state = get("state")?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let action = get("action")?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let valid = get("valid")?.to_vec1::<u8>()?;
+        let spans = get("episode")?.to_vec2::<i64>()?;
+        let theta = get("theta")?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let n = state.len();
+        if action.len() != n || valid.len() != n {
+            return Err(data_error(format!(
+                "`state` has {n} rows but `action` {} and `valid` {}",
+                action.len(),
+                valid.len()
+            )));
+        }
+        let names = |key: &str| -> Vec<String> {
+            meta.get(key)
+                .map(|s| s.split(',').map(str::to_string).collect())
+                .unwrap_or_default()
+        };
+        let (vehicles, scenarios) = (names("vehicles"), names("scenarios"));
+        if theta.len() != spans.len() || vehicles.len() != spans.len() {
+            return Err(data_error(format!(
+                "{} episodes but {} θ rows and {} vehicle names",
+                spans.len(),
+                theta.len(),
+                vehicles.len()
+            )));
+        }
+        let mut next = 0usize;
+        let mut episodes = Vec::new();
+        for (e, span) in spans.iter().enumerate() {
+            let (start, len) = (span[0] as usize, span[1] as usize);
+            if start != next || len == 0 || start + len > n {
+                return Err(data_error(format!(
+                    "episode {e} spans {start}..{} (expected to start at {next}, within {n} steps)",
+                    start + len
+                )));
+            }
+            next = start + len;
+            episodes.push(EpisodeInfo {
+                start,
+                len,
+                theta: std::array::from_fn(|k| theta[e][k]),
+                vehicle: vehicles[e].clone(),
+                scenario: scenarios.get(e).cloned().unwrap_or_default(),
+            });
+        }
+        if next != n {
+            return Err(data_error(format!("episodes cover {next} of {n} steps")));
+        }
+        let mut data = Self {
+            states: state
+                .iter()
+                .map(|r| std::array::from_fn(|k| r[k]))
+                .collect(),
+            actions: action
+                .iter()
+                .map(|r| std::array::from_fn(|k| r[k]))
+                .collect(),
+            valid,
+            episodes,
+            episode_of: Vec::new(),
+        };
+        data.index();
+        Ok(data)
+    }
+
+    /// Steps usable as rollout origins: valid, with at least one logged state after them.
+    pub fn origins(&self) -> Vec<usize> {
+        (0..self.len())
+            .filter(|&i| {
+                let ep = self.episode(i);
+                self.valid[i] == 1 && i + 1 < ep.start + ep.len
+            })
+            .collect()
+    }
+
+    /// Appends the window W_i (K pairs (x_τ, a_{τ−1}), τ = i−K+1 … i, repeating the episode's
+    /// first pair before its start; a_{−1} = 0) to `states` and `actions`.
+    pub fn window_into(&self, i: usize, k: usize, states: &mut Vec<f32>, actions: &mut Vec<f32>) {
+        let start = self.episode(i).start;
+        for j in 0..k {
+            let tau = (i + 1 + j).saturating_sub(k).max(start);
+            states.extend_from_slice(&self.states[tau]);
+            if tau == start {
+                actions.extend_from_slice(&[0.0; ACTION_DIM]);
+            } else {
+                actions.extend_from_slice(&self.actions[tau - 1]);
+            }
+        }
+    }
+
+    /// The batch of origins `idx` with windows of `k` and horizon `k_pred`.
+    pub fn batch(&self, idx: &[usize], k: usize, k_pred: usize, device: &Device) -> Result<Batch> {
+        let b = idx.len();
+        let (mut ws, mut wa) = (Vec::new(), Vec::new());
+        let (mut origin, mut actions, mut targets, mut mask, mut theta) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for &i in idx {
+            let ep = self.episode(i);
+            let end = ep.start + ep.len;
+            self.window_into(i, k, &mut ws, &mut wa);
+            origin.extend_from_slice(&self.states[i]);
+            let mut alive = true;
+            for step in 0..k_pred {
+                let t = i + step;
+                let inside = t + 1 < end;
+                actions.extend_from_slice(&self.actions[t.min(end - 1)]);
+                targets.extend_from_slice(&self.states[(t + 1).min(end - 1)]);
+                alive = alive && inside && self.valid[(t + 1).min(end - 1)] == 1;
+                mask.push(if alive { 1.0f32 } else { 0.0 });
+            }
+            theta.extend_from_slice(&ep.theta);
+        }
+        Ok(Batch {
+            window_states: Tensor::from_vec(ws, (b, k, STATE_DIM), device)?,
+            window_actions: Tensor::from_vec(wa, (b, k, ACTION_DIM), device)?,
+            origin: Tensor::from_vec(origin, (b, STATE_DIM), device)?,
+            actions: Tensor::from_vec(actions, (b, k_pred, ACTION_DIM), device)?,
+            targets: Tensor::from_vec(targets, (b, k_pred, STATE_DIM), device)?,
+            mask: Tensor::from_vec(mask, (b, k_pred), device)?,
+            theta: Tensor::from_vec(theta, (b, THETA_DIM), device)?,
+        })
+    }
+
+    /// Per-component standard deviation of the states (floored), for the normaliser.
+    pub fn state_scale(&self) -> [f32; STATE_DIM] {
+        let n = self.len().max(1) as f64;
+        std::array::from_fn(|k| {
+            let mean = self.states.iter().map(|s| s[k] as f64).sum::<f64>() / n;
+            let var = self
+                .states
+                .iter()
+                .map(|s| (s[k] as f64 - mean).powi(2))
+                .sum::<f64>()
+                / n;
+            var.sqrt().max(1e-2) as f32
+        })
+    }
+}

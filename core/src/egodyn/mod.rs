@@ -1,0 +1,391 @@
+//! The ego-dynamics encoder-decoder (paper Section III-A, Algorithm `alg:vd-encdec`; DESIGN.md
+//! §4): online chassis identification with a physics-informed neural ODE.
+//!
+//! - [`encoder`]: φ_phys (Eq. `eq:phys-feat`), the GRU context encoder and the tanh-bounded
+//!   log-space parameter head, run in two weight-shared stages (θ_nom, then θ̂⁽¹⁾).
+//! - [`tire`]: the neural tire (Eq. `eq:neural-tire`).
+//! - [`ode`]: slip angles (Eq. `eq:slip-angles`) and the bicycle ODE (Eq. `eq:bicycle-ode`)
+//!   with Euler substeps.
+//! - [`predictor`]: the dynamics predictor with its zero-initialised residual (Eq. `eq:dynpred`).
+//! - [`loss`]: L_aux (Eq. `eq:aux-loss`) and L_param (Eq. `eq:param-loss`).
+//! - [`online`]: the step-by-step identifier and the imagination-time update
+//!   (Eq. `eq:online-ctx`).
+//! - [`data`]: logged driving (expert with exploratory noise) as safetensors bytes, and batches.
+//!
+//! Decision the paper leaves open: a window W_t pairs each state x_τ with the action a_{τ−1}
+//! that produced it (a_{−1} = 0), so ψ_t is known before a_t is chosen: the actor and the world
+//! model's token at t can both use it, and the predictor then maps (ψ_t, x_t, a_t) to x_{t+1}.
+//! Windows shorter than K at an episode start repeat their first pair.
+
+pub mod data;
+pub mod encoder;
+pub mod loss;
+pub mod nn;
+pub mod ode;
+pub mod online;
+pub mod predictor;
+pub mod tire;
+pub mod train;
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Result, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::sim::fleet::{self, Theta};
+pub use nn::Params;
+
+/// Number of chassis parameters θ = [m, Iz, lf, lr, Cf, Cr, δmax].
+pub const THETA_DIM: usize = 7;
+/// Ego state x = [vx, vy, ax, ay, ω, ω̇] (m/s, m/s, m/s², m/s², rad/s, rad/s²).
+pub const STATE_DIM: usize = 6;
+/// Action a = [a_acc, a_steer] in [−1, 1].
+pub const ACTION_DIM: usize = 2;
+
+/// Which model the same code builds (DESIGN.md §4 ablations).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Variant {
+    /// Physics features, parameter head, neural tire, bicycle ODE, residual; K_pred = 5.
+    Full,
+    /// A pure residual MLP predictor: no φ_phys, no parameter head, no L_param.
+    NoOde,
+    /// The full model trained with K_pred = 1.
+    SingleStep,
+}
+
+impl Variant {
+    pub fn parse(name: &str) -> std::result::Result<Self, String> {
+        match name {
+            "full" => Ok(Self::Full),
+            "no-ode" => Ok(Self::NoOde),
+            "single-step" => Ok(Self::SingleStep),
+            other => Err(format!(
+                "unknown ego-dynamics variant `{other}`; choose full, no-ode or single-step"
+            )),
+        }
+    }
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Full => "full",
+            Self::NoOde => "no-ode",
+            Self::SingleStep => "single-step",
+        }
+    }
+
+    /// Whether the model has φ_phys, the parameter head and the ODE.
+    pub fn physics(&self) -> bool {
+        !matches!(self, Self::NoOde)
+    }
+}
+
+/// Sizes, loss weights and optimiser settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EgoDynConfig {
+    pub variant: Variant,
+    /// Context window K (steps).
+    pub window: usize,
+    /// |ψ|.
+    pub context: usize,
+    pub gru_hidden: usize,
+    /// Hidden width of the parameter head and the residual MLP.
+    pub head_hidden: usize,
+    /// Hidden width of the neural tire's two tanh layers.
+    pub tire_hidden: usize,
+    /// Prediction horizon K_pred of L_aux (steps).
+    pub k_pred: usize,
+    /// Euler substeps per 0.1 s step.
+    pub substeps: usize,
+    /// Fixed acceleration limit a_max of F_xr = a_acc·m·a_max (m/s²).
+    pub a_max: f64,
+    pub alpha_aux: f64,
+    pub alpha_param: f64,
+    pub learning_rate: f64,
+    pub batch: usize,
+    /// Training updates.
+    pub updates: usize,
+    /// Global-norm gradient clip.
+    pub grad_clip: f64,
+    pub seed: u64,
+}
+
+impl EgoDynConfig {
+    /// The paper's sizes (K = 16, |ψ| = 32, GRU 128, K_pred = 5).
+    pub fn paper() -> Self {
+        Self {
+            variant: Variant::Full,
+            window: 16,
+            context: 32,
+            gru_hidden: 128,
+            head_hidden: 128,
+            tire_hidden: 32,
+            k_pred: 5,
+            substeps: 10,
+            a_max: 3.0,
+            alpha_aux: 1.0,
+            alpha_param: 1.0,
+            learning_rate: 1e-3,
+            batch: 256,
+            updates: 6000,
+            grad_clip: 10.0,
+            seed: 0,
+        }
+    }
+
+    /// The paper's sizes with an update budget that trains in under 30 minutes on 2 cores.
+    pub fn cpu() -> Self {
+        Self {
+            updates: 3000,
+            ..Self::paper()
+        }
+    }
+
+    /// Tiny, for tests: seconds.
+    pub fn smoke() -> Self {
+        Self {
+            window: 8,
+            context: 8,
+            gru_hidden: 16,
+            head_hidden: 16,
+            tire_hidden: 8,
+            k_pred: 3,
+            substeps: 5,
+            batch: 32,
+            updates: 60,
+            ..Self::paper()
+        }
+    }
+
+    pub fn preset(name: &str) -> std::result::Result<Self, String> {
+        match name {
+            "paper" => Ok(Self::paper()),
+            "cpu" => Ok(Self::cpu()),
+            "smoke" => Ok(Self::smoke()),
+            other => Err(format!(
+                "unknown preset `{other}`; choose paper, cpu or smoke"
+            )),
+        }
+    }
+
+    /// Applies the variant's fixed choices (single-step means K_pred = 1).
+    pub fn with_variant(mut self, variant: Variant) -> Self {
+        self.variant = variant;
+        if variant == Variant::SingleStep {
+            self.k_pred = 1;
+        }
+        self
+    }
+}
+
+/// Fixed normalisation, stored next to the weights: per-component state scales, θ_nom and the
+/// per-parameter log bounds b of the parameter head.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Normaliser {
+    pub state_scale: [f32; STATE_DIM],
+    pub theta_nom: [f32; THETA_DIM],
+    pub theta_bound: [f32; THETA_DIM],
+}
+
+impl Normaliser {
+    /// θ_nom = geometric mean of the training fleet's base θ*; b = the largest |ln(θ*/θ_nom)|
+    /// over the whole fleet (zero-shot pair included) plus the randomisation range ln 1.5 and a
+    /// 0.2 margin, so that both zero-shot vehicles lie inside the head's range.
+    pub fn from_fleet(state_scale: [f32; STATE_DIM]) -> Self {
+        let theta = |v: &fleet::VehicleSpec| fleet::VehicleInstance::nominal(v).theta().to_array();
+        let pool = fleet::training_pool();
+        let mut log_mean = [0.0f64; THETA_DIM];
+        for v in &pool {
+            for (k, x) in theta(v).iter().enumerate() {
+                log_mean[k] += x.ln() / pool.len() as f64;
+            }
+        }
+        let mut bound = [0.0f64; THETA_DIM];
+        for v in fleet::fleet() {
+            for (k, x) in theta(&v).iter().enumerate() {
+                bound[k] = bound[k].max((x.ln() - log_mean[k]).abs());
+            }
+        }
+        Self {
+            state_scale,
+            theta_nom: log_mean.map(|l| l.exp() as f32),
+            theta_bound: bound.map(|b| (b + 1.5f64.ln() + 0.2) as f32),
+        }
+    }
+
+    pub fn state_scale_tensor(&self, device: &Device) -> Result<Tensor> {
+        Tensor::from_slice(&self.state_scale, (1, STATE_DIM), device)
+    }
+
+    pub fn theta_nom_tensor(&self, device: &Device) -> Result<Tensor> {
+        Tensor::from_slice(&self.theta_nom, (1, THETA_DIM), device)
+    }
+
+    fn to_tensors(&self, device: &Device) -> Result<Vec<(String, Tensor)>> {
+        Ok(vec![
+            (
+                "norm.state_scale".into(),
+                Tensor::from_slice(&self.state_scale, STATE_DIM, device)?,
+            ),
+            (
+                "norm.theta_nom".into(),
+                Tensor::from_slice(&self.theta_nom, THETA_DIM, device)?,
+            ),
+            (
+                "norm.theta_bound".into(),
+                Tensor::from_slice(&self.theta_bound, THETA_DIM, device)?,
+            ),
+        ])
+    }
+
+    fn from_tensors(tensors: &HashMap<String, Tensor>) -> Result<Self> {
+        let read = |name: &str, n: usize| -> Result<Vec<f32>> {
+            let t = tensors.get(name).ok_or_else(|| {
+                candle_core::Error::Msg(format!("weights: missing tensor `{name}`"))
+            })?;
+            if t.elem_count() != n {
+                return Err(candle_core::Error::Msg(format!(
+                    "weights: tensor `{name}` has {} values, expected {n}",
+                    t.elem_count()
+                )));
+            }
+            t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
+        };
+        let s = read("norm.state_scale", STATE_DIM)?;
+        let n = read("norm.theta_nom", THETA_DIM)?;
+        let b = read("norm.theta_bound", THETA_DIM)?;
+        Ok(Self {
+            state_scale: std::array::from_fn(|i| s[i]),
+            theta_nom: std::array::from_fn(|i| n[i]),
+            theta_bound: std::array::from_fn(|i| b[i]),
+        })
+    }
+}
+
+/// θ as f32, in the order of [`Theta::NAMES`].
+pub fn theta_f32(theta: &Theta) -> [f32; THETA_DIM] {
+    theta.to_array().map(|x| x as f32)
+}
+
+/// The whole ego-dynamics module.
+pub struct EgoDynamics {
+    pub config: EgoDynConfig,
+    pub norm: Normaliser,
+    pub encoder: encoder::Encoder,
+    pub predictor: predictor::Predictor,
+    params: Params,
+    device: Device,
+}
+
+/// Output of the two-stage encoding of a batch of windows.
+pub struct Encoded {
+    /// ψ_t, (batch, |ψ|).
+    pub psi: Tensor,
+    /// θ̂_t, (batch, 7); θ_nom for the `no-ode` variant.
+    pub theta_hat: Tensor,
+}
+
+impl EgoDynamics {
+    /// A freshly initialised module (seeded from `config.seed`).
+    pub fn new(config: EgoDynConfig, norm: Normaliser, device: &Device) -> Result<Self> {
+        let params = Params::seeded(config.seed, device);
+        Self::build(config, norm, params, device)
+    }
+
+    /// Loads weights saved by [`EgoDynamics::to_safetensors`]; a truncated buffer, a missing or
+    /// misshapen tensor is an error naming what is wrong.
+    pub fn from_safetensors(config: EgoDynConfig, bytes: &[u8], device: &Device) -> Result<Self> {
+        let tensors = candle_core::safetensors::load_buffer(bytes, device).map_err(|e| {
+            candle_core::Error::Msg(format!("weights: unreadable safetensors ({e})"))
+        })?;
+        let norm = Normaliser::from_tensors(&tensors)?;
+        let params = Params::loaded(tensors, device);
+        Self::build(config, norm, params, device)
+    }
+
+    fn build(
+        config: EgoDynConfig,
+        norm: Normaliser,
+        params: Params,
+        device: &Device,
+    ) -> Result<Self> {
+        let encoder = encoder::Encoder::new(&params.pp("encoder"), &config)?;
+        let predictor = predictor::Predictor::new(&params.pp("predictor"), &config, &norm)?;
+        Ok(Self {
+            config,
+            norm,
+            encoder,
+            predictor,
+            params,
+            device: device.clone(),
+        })
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Every trainable parameter by name.
+    pub fn vars(&self) -> std::collections::BTreeMap<String, candle_core::Var> {
+        self.params.vars()
+    }
+
+    /// Weights and normalisation as safetensors bytes.
+    pub fn to_safetensors(&self) -> Result<Vec<u8>> {
+        let mut tensors: Vec<(String, Tensor)> = self
+            .vars()
+            .into_iter()
+            .map(|(k, v)| (k, v.as_tensor().clone()))
+            .collect();
+        tensors.extend(self.norm.to_tensors(&self.device)?);
+        let views: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, t)| (k.as_str(), t)).collect();
+        safetensors::serialize(views, None)
+            .map_err(|e| candle_core::Error::Msg(format!("weights: {e}")))
+    }
+
+    /// Algorithm `alg:vd-encdec` lines 1-5: two weight-shared encoding stages over windows of
+    /// shape (batch, K, 6) states and (batch, K, 2) actions.
+    pub fn encode(&self, states: &Tensor, actions: &Tensor) -> Result<Encoded> {
+        let (batch, _k, _s) = states.dims3()?;
+        let nominal = self
+            .norm
+            .theta_nom_tensor(&self.device)?
+            .repeat((batch, 1))?;
+        if !self.config.variant.physics() {
+            let psi = self.encoder.context(states, actions, None, &self.norm)?;
+            return Ok(Encoded {
+                psi,
+                theta_hat: nominal,
+            });
+        }
+        let first = self.encoder.encode(states, actions, &nominal, &self.norm)?;
+        self.encoder
+            .encode(states, actions, &first.theta_hat, &self.norm)
+    }
+
+    /// One encoding stage with given θ (Eq. `eq:online-ctx`, second line, uses θ̂_t).
+    pub fn encode_with(
+        &self,
+        states: &Tensor,
+        actions: &Tensor,
+        theta: &Tensor,
+    ) -> Result<Encoded> {
+        if !self.config.variant.physics() {
+            return self.encode(states, actions);
+        }
+        self.encoder.encode(states, actions, theta, &self.norm)
+    }
+
+    /// One predictor step x̂_{t+1} = f(ψ, x_t, a_t; θ̂) for (batch, 6) states, (batch, 2) actions.
+    pub fn predict(
+        &self,
+        psi: &Tensor,
+        state: &Tensor,
+        action: &Tensor,
+        theta: &Tensor,
+    ) -> Result<Tensor> {
+        self.predictor
+            .forward(psi, state, action, theta, &self.norm, &self.config)
+    }
+}

@@ -1,0 +1,282 @@
+//! Building blocks that train on candle's CPU backend: a seeded parameter store (the CPU
+//! device cannot be seeded, so every initial weight is drawn from our own ChaCha stream), a
+//! linear layer, a tanh/SiLU MLP, a GRU cell, and `atan` / `sigmoid` composed from ops that
+//! carry gradients (candle has no `atan`, and composing keeps every gradient path explicit).
+
+use std::cell::RefCell;
+use std::collections::{BTreeMap, HashMap};
+use std::rc::Rc;
+
+use candle_core::{DType, Device, Result, Tensor, Var};
+use rand::Rng;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// How a new weight is initialised.
+#[derive(Clone, Copy, Debug)]
+pub enum Init {
+    /// Uniform in ±1/√fan_in (PyTorch's default for linear layers).
+    FanIn(usize),
+    Zeros,
+    Const(f32),
+}
+
+struct Store {
+    vars: BTreeMap<String, Var>,
+    source: Option<HashMap<String, Tensor>>,
+    rng: ChaCha8Rng,
+}
+
+/// Creates (seeded) or loads (from a safetensors map) named parameters. Names follow the
+/// module tree: `encoder.gru.w_in`, `predictor.residual.l0.weight`, ...
+#[derive(Clone)]
+pub struct Params {
+    store: Rc<RefCell<Store>>,
+    prefix: String,
+    device: Device,
+}
+
+impl Params {
+    /// Fresh parameters drawn from `seed`.
+    pub fn seeded(seed: u64, device: &Device) -> Self {
+        Self::with_source(None, seed, device)
+    }
+
+    /// Parameters loaded from `tensors`; a missing name or a wrong shape is an error that names it.
+    pub fn loaded(tensors: HashMap<String, Tensor>, device: &Device) -> Self {
+        Self::with_source(Some(tensors), 0, device)
+    }
+
+    fn with_source(source: Option<HashMap<String, Tensor>>, seed: u64, device: &Device) -> Self {
+        Self {
+            store: Rc::new(RefCell::new(Store {
+                vars: BTreeMap::new(),
+                source,
+                rng: ChaCha8Rng::seed_from_u64(seed),
+            })),
+            prefix: String::new(),
+            device: device.clone(),
+        }
+    }
+
+    /// A view whose names are prefixed with `name.`.
+    pub fn pp(&self, name: &str) -> Self {
+        let prefix = if self.prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{}.{name}", self.prefix)
+        };
+        Self {
+            store: Rc::clone(&self.store),
+            prefix,
+            device: self.device.clone(),
+        }
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The parameter `name` of `shape`.
+    pub fn get(&self, shape: &[usize], name: &str, init: Init) -> Result<Tensor> {
+        let full = if self.prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{}.{name}", self.prefix)
+        };
+        let mut store = self.store.borrow_mut();
+        if let Some(v) = store.vars.get(&full) {
+            return Ok(v.as_tensor().clone());
+        }
+        let tensor = match &store.source {
+            Some(source) => {
+                let t = source.get(&full).ok_or_else(|| {
+                    candle_core::Error::Msg(format!("weights: missing tensor `{full}`"))
+                })?;
+                if t.dims() != shape {
+                    return Err(candle_core::Error::Msg(format!(
+                        "weights: tensor `{full}` has shape {:?}, the model needs {shape:?}",
+                        t.dims()
+                    )));
+                }
+                t.to_dtype(DType::F32)?.to_device(&self.device)?
+            }
+            None => {
+                let n: usize = shape.iter().product();
+                let data: Vec<f32> = match init {
+                    Init::Zeros => vec![0.0; n],
+                    Init::Const(c) => vec![c; n],
+                    Init::FanIn(fan_in) => {
+                        let bound = 1.0 / (fan_in.max(1) as f32).sqrt();
+                        (0..n)
+                            .map(|_| store.rng.random_range(-bound..bound))
+                            .collect()
+                    }
+                };
+                Tensor::from_vec(data, shape, &self.device)?
+            }
+        };
+        let var = Var::from_tensor(&tensor)?;
+        let out = var.as_tensor().clone();
+        store.vars.insert(full, var);
+        Ok(out)
+    }
+
+    /// Every parameter created so far, by name.
+    pub fn vars(&self) -> BTreeMap<String, Var> {
+        self.store.borrow().vars.clone()
+    }
+}
+
+/// y = x Wᵀ + b for x of shape (..., in).
+#[derive(Clone, Debug)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Linear {
+    pub fn new(p: &Params, inputs: usize, outputs: usize, zero: bool) -> Result<Self> {
+        let init = if zero {
+            Init::Zeros
+        } else {
+            Init::FanIn(inputs)
+        };
+        let bias_init = if zero {
+            Init::Zeros
+        } else {
+            Init::FanIn(inputs)
+        };
+        Ok(Self {
+            weight: p.get(&[outputs, inputs], "weight", init)?,
+            bias: p.get(&[outputs], "bias", bias_init)?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let inputs = dims[dims.len() - 1];
+        let rows = x.elem_count() / inputs;
+        let y = x
+            .reshape((rows, inputs))?
+            .matmul(&self.weight.t()?)?
+            .broadcast_add(&self.bias)?;
+        let mut out = dims;
+        let last = out.len() - 1;
+        out[last] = self.weight.dim(0)?;
+        y.reshape(out)
+    }
+}
+
+/// Hidden activation of an [`Mlp`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    Tanh,
+    Silu,
+}
+
+/// A stack of linear layers with an activation between them; optionally the last layer starts
+/// at zero, so the MLP outputs exactly 0 until it has learned something.
+#[derive(Clone, Debug)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+    activation: Activation,
+}
+
+impl Mlp {
+    pub fn new(
+        p: &Params,
+        sizes: &[usize],
+        activation: Activation,
+        zero_last: bool,
+    ) -> Result<Self> {
+        let mut layers = Vec::new();
+        for i in 0..sizes.len() - 1 {
+            let last = i == sizes.len() - 2;
+            layers.push(Linear::new(
+                &p.pp(&format!("l{i}")),
+                sizes[i],
+                sizes[i + 1],
+                last && zero_last,
+            )?);
+        }
+        Ok(Self { layers, activation })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = x.clone();
+        for (i, layer) in self.layers.iter().enumerate() {
+            h = layer.forward(&h)?;
+            if i + 1 < self.layers.len() {
+                h = match self.activation {
+                    Activation::Tanh => h.tanh()?,
+                    Activation::Silu => h.silu()?,
+                };
+            }
+        }
+        Ok(h)
+    }
+}
+
+/// σ(x) = (1 + tanh(x/2)) / 2, composed so that it keeps its gradient.
+pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
+    x.affine(0.5, 0.0)?.tanh()?.affine(0.5, 0.5)
+}
+
+/// atan(x) for any real x, with gradient: two half-angle reductions
+/// atan(x) = 2·atan(x / (1 + √(1 + x²))) bring |x| below tan(π/8) ≈ 0.414, where the odd Taylor
+/// series to x¹¹ is accurate to about 1e-6 rad.
+pub fn atan(x: &Tensor) -> Result<Tensor> {
+    let halve =
+        |u: &Tensor| -> Result<Tensor> { u.div(&(u.sqr()?.affine(1.0, 1.0)?.sqrt()? + 1.0)?) };
+    let u = halve(&halve(x)?)?;
+    let u2 = u.sqr()?;
+    // Horner form of u (1 − u²/3 + u⁴/5 − u⁶/7 + u⁸/9 − u¹⁰/11).
+    let mut poly = u2.affine(-1.0 / 11.0, 1.0 / 9.0)?;
+    for c in [-1.0 / 7.0, 1.0 / 5.0, -1.0 / 3.0, 1.0] {
+        poly = (poly * &u2)?.affine(1.0, c)?;
+    }
+    (poly * u)?.affine(4.0, 0.0)
+}
+
+/// A GRU cell (PyTorch's gate layout): r, z = σ(W x + U h + b), n = tanh(W_n x + b_n +
+/// r ⊙ (U_n h + b_hn)), h' = (1 − z) ⊙ n + z ⊙ h.
+#[derive(Clone, Debug)]
+pub struct Gru {
+    w_in: Linear,
+    w_hidden: Linear,
+    hidden: usize,
+}
+
+impl Gru {
+    pub fn new(p: &Params, inputs: usize, hidden: usize) -> Result<Self> {
+        Ok(Self {
+            w_in: Linear::new(&p.pp("w_in"), inputs, 3 * hidden, false)?,
+            w_hidden: Linear::new(&p.pp("w_hidden"), hidden, 3 * hidden, false)?,
+            hidden,
+        })
+    }
+
+    pub fn hidden(&self) -> usize {
+        self.hidden
+    }
+
+    /// Runs over `x` of shape (batch, steps, inputs) from h = 0; returns the last hidden state
+    /// (batch, hidden).
+    pub fn last_state(&self, x: &Tensor) -> Result<Tensor> {
+        let (batch, steps, _inputs) = x.dims3()?;
+        let hs = self.hidden;
+        // All input projections in one matmul.
+        let projected = self.w_in.forward(x)?;
+        let mut h = Tensor::zeros((batch, hs), DType::F32, x.device())?;
+        for t in 0..steps {
+            let xi = projected.narrow(1, t, 1)?.squeeze(1)?;
+            let hh = self.w_hidden.forward(&h)?;
+            let r = sigmoid(&(xi.narrow(1, 0, hs)? + hh.narrow(1, 0, hs)?)?)?;
+            let z = sigmoid(&(xi.narrow(1, hs, hs)? + hh.narrow(1, hs, hs)?)?)?;
+            let n = (xi.narrow(1, 2 * hs, hs)? + (r * hh.narrow(1, 2 * hs, hs)?)?)?.tanh()?;
+            h = ((&n - (&z * &n)?)? + (z * h)?)?;
+        }
+        Ok(h)
+    }
+}

@@ -1,0 +1,81 @@
+//! The dynamics predictor (paper Eq. `eq:dynpred`):
+//! x̂_{t+1} = ODE(x_t³, a_t; θ̂_t) + s ⊙ η(ψ_t, x_t/s, a_t), the Euler-discretised bicycle step
+//! plus a zero-initialised residual MLP in normalised state space (s = the state scales), so
+//! training starts from the pure physics prediction. The `no-ode` variant keeps only the
+//! residual around the current state: x̂_{t+1} = x_t + s ⊙ η(ψ_t, x_t/s, a_t).
+
+use candle_core::{Result, Tensor, D};
+
+use super::nn::{Activation, Mlp, Params};
+use super::ode::{bicycle_step, OdeParams};
+use super::tire::NeuralTire;
+use super::{EgoDynConfig, Normaliser, ACTION_DIM, STATE_DIM};
+
+pub struct Predictor {
+    pub tire: Option<NeuralTire>,
+    residual: Mlp,
+}
+
+impl Predictor {
+    pub fn new(p: &Params, config: &EgoDynConfig, norm: &Normaliser) -> Result<Self> {
+        let tire = if config.variant.physics() {
+            let stiffness_ref = ((norm.theta_nom[4] as f64) * (norm.theta_nom[5] as f64)).sqrt();
+            Some(NeuralTire::new(
+                &p.pp("tire"),
+                config.tire_hidden,
+                stiffness_ref,
+            )?)
+        } else {
+            None
+        };
+        let residual = Mlp::new(
+            &p.pp("residual"),
+            &[
+                config.context + STATE_DIM + ACTION_DIM,
+                config.head_hidden,
+                config.head_hidden,
+                STATE_DIM,
+            ],
+            Activation::Silu,
+            true,
+        )?;
+        Ok(Self { tire, residual })
+    }
+
+    /// The physics part alone: the ODE step with θ (batch, 7), or x_t for `no-ode`.
+    pub fn physics(
+        &self,
+        state: &Tensor,
+        action: &Tensor,
+        theta: &Tensor,
+        config: &EgoDynConfig,
+    ) -> Result<Tensor> {
+        match &self.tire {
+            Some(tire) => bicycle_step(
+                state,
+                action,
+                &OdeParams::from_theta(theta)?,
+                tire,
+                config.substeps,
+                config.a_max,
+            ),
+            None => Ok(state.clone()),
+        }
+    }
+
+    /// x̂_{t+1} for ψ (batch, |ψ|), x_t (batch, 6), a_t (batch, 2), θ̂ (batch, 7).
+    pub fn forward(
+        &self,
+        psi: &Tensor,
+        state: &Tensor,
+        action: &Tensor,
+        theta: &Tensor,
+        norm: &Normaliser,
+        config: &EgoDynConfig,
+    ) -> Result<Tensor> {
+        let scale = norm.state_scale_tensor(state.device())?;
+        let base = self.physics(state, action, theta, config)?;
+        let input = Tensor::cat(&[psi, &state.broadcast_div(&scale)?, action], D::Minus1)?;
+        base + self.residual.forward(&input)?.broadcast_mul(&scale)?
+    }
+}

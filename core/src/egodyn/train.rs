@@ -1,0 +1,96 @@
+//! Training of the ego-dynamics module on logged driving: Adam (no weight decay) on
+//! α_aux·L_aux + α_param·L_param with global-norm clipping, origins drawn from a seeded stream.
+
+use candle_core::{Result, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::data::Dataset;
+use super::EgoDynamics;
+
+/// Losses of one update.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct UpdateLosses {
+    pub total: f32,
+    pub aux: f32,
+    pub param: f32,
+    pub grad_norm: f32,
+}
+
+pub struct Trainer {
+    pub model: EgoDynamics,
+    optimiser: AdamW,
+    vars: Vec<Var>,
+    origins: Vec<usize>,
+    rng: ChaCha8Rng,
+    pub updates: usize,
+}
+
+impl Trainer {
+    pub fn new(model: EgoDynamics, data: &Dataset) -> Result<Self> {
+        let vars: Vec<Var> = model.vars().into_values().collect();
+        let optimiser = AdamW::new(
+            vars.clone(),
+            ParamsAdamW {
+                lr: model.config.learning_rate,
+                weight_decay: 0.0,
+                ..Default::default()
+            },
+        )?;
+        let origins = data.origins();
+        if origins.is_empty() {
+            return Err(candle_core::Error::Msg(
+                "ego-dynamics: the dataset has no usable rollout origins".into(),
+            ));
+        }
+        let rng = ChaCha8Rng::seed_from_u64(model.config.seed ^ 0x7a41);
+        Ok(Self {
+            model,
+            optimiser,
+            vars,
+            origins,
+            rng,
+            updates: 0,
+        })
+    }
+
+    /// One update on a fresh random batch; the learning rate follows a cosine decay to 10%
+    /// over `config.updates`.
+    pub fn update(&mut self, data: &Dataset) -> Result<UpdateLosses> {
+        let c = &self.model.config;
+        let progress = (self.updates as f64 / c.updates.max(1) as f64).min(1.0);
+        let lr =
+            c.learning_rate * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()));
+        self.optimiser.set_learning_rate(lr);
+        let idx: Vec<usize> = (0..c.batch)
+            .map(|_| self.origins[self.rng.random_range(0..self.origins.len())])
+            .collect();
+        let batch = data.batch(&idx, c.window, c.k_pred, self.model.device())?;
+        let (losses, _) = self.model.losses(&batch)?;
+        let mut grads = losses.total.backward()?;
+        let mut norm2 = 0.0f64;
+        for v in &self.vars {
+            if let Some(g) = grads.get(v.as_tensor()) {
+                norm2 += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+            }
+        }
+        let norm = norm2.sqrt();
+        if norm > c.grad_clip {
+            let factor = c.grad_clip / norm;
+            for v in &self.vars {
+                if let Some(g) = grads.remove(v.as_tensor()) {
+                    grads.insert(v.as_tensor(), g.affine(factor, 0.0)?);
+                }
+            }
+        }
+        self.optimiser.step(&grads)?;
+        self.updates += 1;
+        Ok(UpdateLosses {
+            total: losses.total.to_scalar()?,
+            aux: losses.aux.to_scalar()?,
+            param: losses.param.to_scalar()?,
+            grad_norm: norm as f32,
+        })
+    }
+}

@@ -1,0 +1,484 @@
+//! `dynadreamer egodyn collect | train | eval`: logged driving, training of the ego-dynamics
+//! module, and the paper's identification and prediction metrics.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use dynadreamer_core::egodyn::data::{collect, Dataset, Exploration};
+use dynadreamer_core::egodyn::online::OnlineIdentifier;
+use dynadreamer_core::egodyn::train::Trainer;
+use dynadreamer_core::egodyn::{
+    EgoDynConfig, EgoDynamics, Normaliser, Variant, STATE_DIM, THETA_DIM,
+};
+use dynadreamer_core::metrics;
+use dynadreamer_core::sim::env::VehicleChoice;
+use dynadreamer_core::sim::fleet::Theta;
+use serde::Serialize;
+
+/// A one-line progress bar with rate and ETA on stderr.
+pub struct Progress {
+    label: String,
+    total: usize,
+    start: Instant,
+    last: Instant,
+}
+
+impl Progress {
+    pub fn new(label: &str, total: usize) -> Self {
+        let now = Instant::now();
+        Self {
+            label: label.into(),
+            total,
+            start: now,
+            last: now,
+        }
+    }
+
+    pub fn tick(&mut self, done: usize, extra: &str) {
+        let now = Instant::now();
+        if done < self.total && now.duration_since(self.last).as_secs_f64() < 0.5 {
+            return;
+        }
+        self.last = now;
+        let elapsed = now.duration_since(self.start).as_secs_f64();
+        let rate = done as f64 / elapsed.max(1e-9);
+        let eta = (self.total - done.min(self.total)) as f64 / rate.max(1e-9);
+        let width = 30;
+        let filled = (width * done / self.total.max(1)).min(width);
+        eprint!(
+            "\r{} [{}{}] {done}/{} {:.1}/s ETA {:.0}s {extra}   ",
+            self.label,
+            "#".repeat(filled),
+            "-".repeat(width - filled),
+            self.total,
+            rate,
+            eta
+        );
+        if done >= self.total {
+            eprintln!();
+        }
+        let _ = std::io::stderr().flush();
+    }
+
+    pub fn elapsed(&self) -> f64 {
+        self.start.elapsed().as_secs_f64()
+    }
+}
+
+/// The evaluation files written next to a training file `FILE`: `FILE.eval` (training-pool
+/// vehicles, other seeds) and `FILE.zero-shot` (Fusorosa and Microlino).
+pub fn eval_paths(train: &Path) -> (PathBuf, PathBuf) {
+    let stem = train.with_extension("");
+    (
+        stem.with_extension("eval.safetensors"),
+        stem.with_extension("zero-shot.safetensors"),
+    )
+}
+
+/// What `egodyn collect` reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct CollectReport {
+    pub files: Vec<(String, usize, usize)>,
+    pub seconds: f64,
+}
+
+/// Seeds of the evaluation files are far from the training seeds.
+const EVAL_SEED_OFFSET: u64 = 1_000_000;
+const ZERO_SHOT_SEED_OFFSET: u64 = 2_000_000;
+
+/// `egodyn collect`: `episodes` training episodes and a quarter as many of each evaluation set.
+pub fn collect_cmd(episodes: usize, out: &Path, seed: u64) -> Result<CollectReport> {
+    let start = Instant::now();
+    let (eval, zero) = eval_paths(out);
+    let eval_episodes = (episodes / 4).max(1);
+    let jobs = [
+        (out.to_path_buf(), VehicleChoice::TrainPool, episodes, seed),
+        (
+            eval,
+            VehicleChoice::TrainPool,
+            eval_episodes,
+            seed + EVAL_SEED_OFFSET,
+        ),
+        (
+            zero,
+            VehicleChoice::ZeroShot,
+            eval_episodes,
+            seed + ZERO_SHOT_SEED_OFFSET,
+        ),
+    ];
+    let mut files = Vec::new();
+    for (path, vehicle, n, s) in jobs {
+        let mut bar = Progress::new(&format!("collect {}", path.display()), n);
+        let data = collect(&vehicle, n, s, Exploration::default(), |e| {
+            bar.tick(e + 1, "")
+        })?;
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)?;
+        }
+        write_atomic(&path, &data.to_safetensors()?)?;
+        files.push((path.display().to_string(), data.episodes.len(), data.len()));
+    }
+    Ok(CollectReport {
+        files,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// Writes through a temporary file and a rename, so a killed run leaves no half file.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("partial");
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+    Ok(())
+}
+
+pub fn load_data(path: &Path) -> Result<Dataset> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    Dataset::from_safetensors(&bytes).with_context(|| format!("in {}", path.display()))
+}
+
+/// What a training run leaves in its folder besides the weights.
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
+pub struct RunInfo {
+    pub config: EgoDynConfig,
+    pub data: String,
+    pub seconds: f64,
+    pub final_aux: f32,
+    pub final_param: f32,
+}
+
+/// `egodyn train`.
+pub fn train_cmd(
+    data_path: &Path,
+    variant: Variant,
+    preset: &str,
+    updates: Option<usize>,
+    seed: u64,
+    out: &Path,
+) -> Result<RunInfo> {
+    let mut config = EgoDynConfig::preset(preset)
+        .map_err(anyhow::Error::msg)?
+        .with_variant(variant);
+    if let Some(u) = updates {
+        config.updates = u;
+    }
+    config.seed = seed;
+    let data = load_data(data_path)?;
+    let device = Device::Cpu;
+    let norm = Normaliser::from_fleet(data.state_scale());
+    let model = EgoDynamics::new(config.clone(), norm, &device)?;
+    let mut trainer = Trainer::new(model, &data)?;
+    std::fs::create_dir_all(out)?;
+    let mut log = std::fs::File::create(out.join("metrics.jsonl"))?;
+    let mut bar = Progress::new(&format!("egodyn train {}", variant.name()), config.updates);
+    let (mut aux, mut param) = (f32::NAN, f32::NAN);
+    let window = 20;
+    let mut recent: Vec<(f32, f32)> = Vec::new();
+    for u in 0..config.updates {
+        let l = trainer.update(&data)?;
+        if !l.total.is_finite() {
+            bail!("egodyn train: the loss became non-finite at update {u}: {l:?}");
+        }
+        recent.push((l.aux, l.param));
+        if recent.len() > window {
+            recent.remove(0);
+        }
+        aux = recent.iter().map(|r| r.0).sum::<f32>() / recent.len() as f32;
+        param = recent.iter().map(|r| r.1).sum::<f32>() / recent.len() as f32;
+        if u % 10 == 0 || u + 1 == config.updates {
+            let line = serde_json::json!({
+                "update": u, "total": l.total, "aux": l.aux, "param": l.param,
+                "grad_norm": l.grad_norm, "seconds": bar.elapsed(),
+            });
+            writeln!(log, "{line}")?;
+        }
+        if (u + 1) % 500 == 0 {
+            write_atomic(
+                &out.join("weights.safetensors"),
+                &trainer.model.to_safetensors()?,
+            )?;
+        }
+        bar.tick(u + 1, &format!("aux {aux:.4} param {param:.4}"));
+    }
+    write_atomic(
+        &out.join("weights.safetensors"),
+        &trainer.model.to_safetensors()?,
+    )?;
+    let info = RunInfo {
+        config,
+        data: data_path.display().to_string(),
+        seconds: bar.elapsed(),
+        final_aux: aux,
+        final_param: param,
+    };
+    std::fs::write(out.join("run.json"), serde_json::to_string_pretty(&info)?)?;
+    Ok(info)
+}
+
+/// Loads a trained module from its run folder.
+pub fn load_run(dir: &Path) -> Result<(EgoDynamics, RunInfo)> {
+    let info: RunInfo = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("run.json"))
+            .with_context(|| format!("reading {}/run.json", dir.display()))?,
+    )
+    .with_context(|| format!("parsing {}/run.json", dir.display()))?;
+    let bytes = std::fs::read(dir.join("weights.safetensors"))
+        .with_context(|| format!("reading {}/weights.safetensors", dir.display()))?;
+    let model = EgoDynamics::from_safetensors(info.config.clone(), &bytes, &Device::Cpu)?;
+    Ok((model, info))
+}
+
+/// Identification metrics of one evaluation set.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct IdMetrics {
+    pub episodes: usize,
+    pub windows: usize,
+    /// Mean over episodes of the per-window relative error, per parameter and averaged.
+    pub rel_err_mean: f64,
+    pub rel_err_per_param: std::collections::BTreeMap<String, f64>,
+    pub rel_err: f64,
+    pub log_mse: f64,
+    /// Standard deviation of the per-episode relative error across episodes.
+    pub consistency: f64,
+}
+
+/// Prediction metrics at horizons 1, 3, 5: normalised MAE (mean over components of
+/// |x̂ − x| / s) and per-component MAE in physical units.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct HorizonMae {
+    pub h1: f64,
+    pub h3: f64,
+    pub h5: f64,
+    pub per_component: std::collections::BTreeMap<String, [f64; 3]>,
+    pub origins: usize,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalReport {
+    pub variant: String,
+    /// Where θ̂ comes from: the parameter head, or θ_nom for `no-ode` (which has none; its
+    /// identification figures are then the nominal guess, a baseline).
+    pub theta_source: String,
+    pub in_dist: IdMetrics,
+    pub zero_shot: IdMetrics,
+    pub mae: std::collections::BTreeMap<String, HorizonMae>,
+}
+
+const STATE_NAMES: [&str; STATE_DIM] = ["vx", "vy", "ax", "ay", "yaw_rate", "yaw_accel"];
+const CHUNK: usize = 512;
+
+/// θ̂ for every step of `data` that has a full window (t ≥ K − 1), by episode.
+fn identify(model: &EgoDynamics, data: &Dataset) -> Result<Vec<Vec<[f32; THETA_DIM]>>> {
+    let k = model.config.window;
+    let mut out = Vec::new();
+    for ep in &data.episodes {
+        let steps: Vec<usize> = (ep.start + k - 1..ep.start + ep.len).collect();
+        let mut thetas = Vec::new();
+        for chunk in steps.chunks(CHUNK) {
+            let (mut ws, mut wa) = (Vec::new(), Vec::new());
+            for &i in chunk {
+                data.window_into(i, k, &mut ws, &mut wa);
+            }
+            let b = chunk.len();
+            let states = Tensor::from_vec(ws, (b, k, STATE_DIM), model.device())?;
+            let actions = Tensor::from_vec(wa, (b, k, 2), model.device())?;
+            let enc = model.encode(&states, &actions)?;
+            for row in enc.theta_hat.to_vec2::<f32>()? {
+                thetas.push(std::array::from_fn(|j| row[j]));
+            }
+        }
+        out.push(thetas);
+    }
+    Ok(out)
+}
+
+fn id_metrics(model: &EgoDynamics, data: &Dataset) -> Result<IdMetrics> {
+    let thetas = identify(model, data)?;
+    let mut per_episode = Vec::new();
+    let mut per_param = [0.0f64; THETA_DIM];
+    let mut log_mse = Vec::new();
+    let mut windows = 0;
+    let mut counted = 0;
+    for (ep, est) in data.episodes.iter().zip(&thetas) {
+        if est.is_empty() {
+            continue;
+        }
+        counted += 1;
+        windows += est.len();
+        let mut ep_param = [0.0f64; THETA_DIM];
+        let mut ep_log = 0.0;
+        for t in est {
+            let r = metrics::relative_errors(t, &ep.theta);
+            for k in 0..THETA_DIM {
+                ep_param[k] += r[k] / est.len() as f64;
+            }
+            ep_log += metrics::log_mse(t, &ep.theta) / est.len() as f64;
+        }
+        for k in 0..THETA_DIM {
+            per_param[k] += ep_param[k];
+        }
+        per_episode.push(ep_param.iter().sum::<f64>() / THETA_DIM as f64);
+        log_mse.push(ep_log);
+    }
+    let n = counted.max(1) as f64;
+    let rel = metrics::mean(&per_episode);
+    Ok(IdMetrics {
+        episodes: counted,
+        windows,
+        rel_err_mean: rel,
+        rel_err_per_param: Theta::NAMES
+            .iter()
+            .zip(per_param)
+            .map(|(name, v)| (name.to_string(), v / n))
+            .collect(),
+        rel_err: rel,
+        log_mse: metrics::mean(&log_mse),
+        consistency: metrics::std_dev(&per_episode),
+    })
+}
+
+fn horizon_mae(model: &EgoDynamics, data: &Dataset) -> Result<HorizonMae> {
+    let k = model.config.window;
+    let horizon = 5;
+    let scale = model.norm.state_scale;
+    // Origins whose next five states are all valid.
+    let origins: Vec<usize> = data
+        .origins()
+        .into_iter()
+        .filter(|&i| {
+            let ep = data.episode(i);
+            i + horizon < ep.start + ep.len && (1..=horizon).all(|h| data.valid[i + h] == 1)
+        })
+        .collect();
+    let mut sums = [[0.0f64; STATE_DIM]; 5];
+    for chunk in origins.chunks(CHUNK) {
+        let batch = data.batch(chunk, k, horizon, model.device())?;
+        let enc = model.encode(&batch.window_states, &batch.window_actions)?;
+        let pred = model.rollout(&enc, &batch, horizon)?;
+        let err = (pred - &batch.targets)?.abs()?.to_vec3::<f32>()?;
+        for sample in err {
+            for (h, row) in sample.iter().enumerate() {
+                for c in 0..STATE_DIM {
+                    sums[h][c] += row[c] as f64;
+                }
+            }
+        }
+    }
+    let n = origins.len().max(1) as f64;
+    let normed = |h: usize| -> f64 {
+        (0..STATE_DIM)
+            .map(|c| sums[h][c] / n / scale[c] as f64)
+            .sum::<f64>()
+            / STATE_DIM as f64
+    };
+    Ok(HorizonMae {
+        h1: normed(0),
+        h3: normed(2),
+        h5: normed(4),
+        per_component: STATE_NAMES
+            .iter()
+            .enumerate()
+            .map(|(c, name)| {
+                (
+                    name.to_string(),
+                    [sums[0][c] / n, sums[2][c] / n, sums[4][c] / n],
+                )
+            })
+            .collect(),
+        origins: origins.len(),
+    })
+}
+
+/// `egodyn eval`: the metrics on the run's evaluation files (or `data`'s).
+pub fn eval_cmd(weights: &Path, data: Option<&Path>) -> Result<EvalReport> {
+    let (model, info) = load_run(weights)?;
+    let train = data.map_or_else(|| PathBuf::from(&info.data), Path::to_path_buf);
+    let (eval_path, zero_path) = eval_paths(&train);
+    let in_dist = load_data(&eval_path)?;
+    let zero = load_data(&zero_path)?;
+    let mut mae = std::collections::BTreeMap::new();
+    mae.insert("in_dist".to_string(), horizon_mae(&model, &in_dist)?);
+    mae.insert("zero_shot".to_string(), horizon_mae(&model, &zero)?);
+    Ok(EvalReport {
+        variant: model.config.variant.name().into(),
+        theta_source: if model.config.variant.physics() {
+            "parameter head".into()
+        } else {
+            "nominal (no parameter head)".into()
+        },
+        in_dist: id_metrics(&model, &in_dist)?,
+        zero_shot: id_metrics(&model, &zero)?,
+        mae,
+    })
+}
+
+/// `egodyn eval --trace FILE`: θ̂ over the first zero-shot episode of `vehicle`, step by step
+/// through the online identifier, as CSV (step, time, θ̂…, θ*…).
+pub fn trace_csv(weights: &Path, data: Option<&Path>, vehicle: &str) -> Result<String> {
+    let (model, info) = load_run(weights)?;
+    let train = data.map_or_else(|| PathBuf::from(&info.data), Path::to_path_buf);
+    let (_, zero_path) = eval_paths(&train);
+    let zero = load_data(&zero_path)?;
+    let Some(ep) = zero
+        .episodes
+        .iter()
+        .find(|e| e.vehicle.eq_ignore_ascii_case(vehicle))
+    else {
+        bail!("no episode of `{vehicle}` in {}", zero_path.display());
+    };
+    let mut csv = String::from("step,time_s");
+    for prefix in ["hat", "true"] {
+        for name in Theta::NAMES {
+            csv.push_str(&format!(",{name}_{prefix}"));
+        }
+    }
+    csv.push('\n');
+    let mut online = OnlineIdentifier::new();
+    for t in 0..ep.len {
+        let i = ep.start + t;
+        let previous = if t == 0 {
+            [0.0; 2]
+        } else {
+            zero.actions[i - 1]
+        };
+        let id = online.push(&model, zero.states[i], previous)?;
+        csv.push_str(&format!("{t},{:.1}", t as f64 * 0.1));
+        for v in id.theta_hat.iter().chain(&ep.theta) {
+            csv.push_str(&format!(",{v}"));
+        }
+        csv.push('\n');
+    }
+    Ok(csv)
+}
+
+/// A readable table of an [`EvalReport`].
+pub fn format_eval(r: &EvalReport) -> String {
+    let mut s = format!(
+        "ego-dynamics eval, variant {} (θ̂ from the {})\n",
+        r.variant, r.theta_source
+    );
+    for (name, m) in [("in-dist", &r.in_dist), ("zero-shot", &r.zero_shot)] {
+        s.push_str(&format!(
+            "{name}: {} episodes, rel err {:.3}, log-MSE {:.3}, consistency {:.3}\n ",
+            m.episodes, m.rel_err, m.log_mse, m.consistency
+        ));
+        for (p, v) in &m.rel_err_per_param {
+            s.push_str(&format!(" {p} {v:.3}"));
+        }
+        s.push('\n');
+    }
+    for (name, m) in &r.mae {
+        s.push_str(&format!(
+            "MAE {name} (normalised): H1 {:.4} H3 {:.4} H5 {:.4} (H5/H1 {:.2}) over {} origins\n",
+            m.h1,
+            m.h3,
+            m.h5,
+            m.h5 / m.h1.max(1e-12),
+            m.origins
+        ));
+    }
+    s
+}
