@@ -155,7 +155,7 @@ fn ode_with_true_theta_tracks_the_simulator_in_the_linear_regime_and_drifts_when
     eprintln!("5-step normalised |vy| + |ω| error: linear {linear:.4}, saturated {saturated:.4}");
     assert!(linear < 0.15, "linear-regime 5-step error {linear}");
     assert!(
-        saturated > 3.0 * linear,
+        saturated > 10.0 * linear,
         "saturated {saturated} vs linear {linear}"
     );
 }
