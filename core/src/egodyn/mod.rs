@@ -124,8 +124,9 @@ impl EgoDynConfig {
             k_pred: 5,
             substeps: 10,
             a_max: 3.0,
+            // Table tab:training_hyper: α_aux / α_param = 1.0 / 0.1.
             alpha_aux: 1.0,
-            alpha_param: 1.0,
+            alpha_param: 0.1,
             learning_rate: 1e-3,
             batch: 256,
             updates: 6000,
@@ -134,10 +135,10 @@ impl EgoDynConfig {
         }
     }
 
-    /// The paper's sizes with an update budget that trains in under 30 minutes on 2 cores.
+    /// The paper's sizes with an update budget that trains in under 30 minutes here.
     pub fn cpu() -> Self {
         Self {
-            updates: 3000,
+            updates: 4500,
             ..Self::paper()
         }
     }

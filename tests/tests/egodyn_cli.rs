@@ -1,0 +1,86 @@
+//! `dynadreamer egodyn collect / train / eval` end to end on a tiny run (issue: ego-dynamics):
+//! the files it writes, the JSON keys the issue names, and errors for bad input.
+
+use std::path::PathBuf;
+
+use dynadreamer_core::egodyn::Variant;
+use dynadreamer_train::egodyn_cmd;
+use serde_json::Value;
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("dynadreamer-egodyn-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn collect_train_eval_writes_what_the_issue_names() {
+    let dir = scratch("e2e");
+    let data = dir.join("d.safetensors");
+    let report = egodyn_cmd::collect_cmd(8, &data, 5).unwrap();
+    assert_eq!(report.files.len(), 3);
+    let (eval, zero) = egodyn_cmd::eval_paths(&data);
+    assert!(data.exists() && eval.exists() && zero.exists());
+    // The zero-shot file holds only the two zero-shot vehicles, the others only training ones.
+    let zero_data = egodyn_cmd::load_data(&zero).unwrap();
+    assert!(zero_data
+        .episodes
+        .iter()
+        .all(|e| e.vehicle == "Fusorosa" || e.vehicle == "Microlino"));
+    let train_data = egodyn_cmd::load_data(&data).unwrap();
+    assert!(train_data
+        .episodes
+        .iter()
+        .all(|e| e.vehicle != "Fusorosa" && e.vehicle != "Microlino"));
+
+    let run = dir.join("run");
+    let info =
+        egodyn_cmd::train_cmd(&data, Variant::Full, "smoke", Some(12), 1, &run).unwrap();
+    assert_eq!(info.config.updates, 12);
+    assert!(run.join("weights.safetensors").exists());
+    let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert!(lines.lines().count() >= 2);
+
+    let report = egodyn_cmd::eval_cmd(&run, None).unwrap();
+    let json: Value = serde_json::to_value(&report).unwrap();
+    assert_eq!(json["variant"], "full");
+    for key in ["m", "iz", "lf", "lr", "cf", "cr", "delta_max"] {
+        assert!(json["in_dist"]["rel_err_per_param"][key].as_f64().unwrap() >= 0.0, "{key}");
+    }
+    for path in [
+        "/in_dist/rel_err_mean",
+        "/zero_shot/rel_err",
+        "/zero_shot/log_mse",
+        "/zero_shot/consistency",
+        "/mae/in_dist/h1",
+        "/mae/in_dist/h3",
+        "/mae/in_dist/h5",
+        "/mae/zero_shot/h1",
+        "/mae/zero_shot/h5",
+    ] {
+        let v = json.pointer(path).and_then(Value::as_f64);
+        assert!(v.is_some_and(f64::is_finite), "{path}: {v:?}");
+    }
+    let csv = egodyn_cmd::trace_csv(&run, None, "Microlino").unwrap();
+    let header = csv.lines().next().unwrap();
+    assert!(header.starts_with("step,time_s,m_hat"), "{header}");
+    assert!(csv.lines().count() > 10);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bad_inputs_are_clear_errors() {
+    let dir = scratch("bad");
+    assert!(Variant::parse("tiny").unwrap_err().contains("full, no-ode or single-step"));
+    let missing = egodyn_cmd::load_data(&dir.join("nope.safetensors")).unwrap_err();
+    assert!(format!("{missing:#}").contains("nope.safetensors"));
+    let broken = dir.join("broken.safetensors");
+    std::fs::write(&broken, b"not a safetensors file").unwrap();
+    let err = egodyn_cmd::load_data(&broken).unwrap_err();
+    assert!(format!("{err:#}").contains("ego-dynamics data"), "{err:#}");
+    let err = egodyn_cmd::train_cmd(&broken, Variant::Full, "huge", None, 0, &dir.join("r"))
+        .unwrap_err();
+    assert!(format!("{err:#}").contains("unknown preset `huge`"), "{err:#}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
