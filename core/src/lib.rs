@@ -4,9 +4,13 @@
 //! - [`sim`]: the driving simulator (chassis, fleet, roads, traffic, BEV, tasks, env, expert).
 //! - [`egodyn`]: the ego-dynamics encoder-decoder (online chassis identification, neural ODE).
 //! - [`metrics`]: the evaluation metrics of the paper's protocol.
+//! - [`nn`]: seeded parameters and layers that keep their gradients on candle's CPU backend.
+//! - [`wm`]: the Transformer world model (in progress).
 //! - [`util`]: seeded sampling and trajectory hashing shared by every module.
 
 pub mod egodyn;
 pub mod metrics;
+pub mod nn;
 pub mod sim;
 pub mod util;
+pub mod wm;

@@ -8,7 +8,8 @@ use dynadreamer_train::egodyn_cmd;
 use serde_json::Value;
 
 fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("dynadreamer-egodyn-{name}-{}", std::process::id()));
+    let dir =
+        std::env::temp_dir().join(format!("dynadreamer-egodyn-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     dir
@@ -35,8 +36,7 @@ fn collect_train_eval_writes_what_the_issue_names() {
         .all(|e| e.vehicle != "Fusorosa" && e.vehicle != "Microlino"));
 
     let run = dir.join("run");
-    let info =
-        egodyn_cmd::train_cmd(&data, Variant::Full, "smoke", Some(12), 1, &run).unwrap();
+    let info = egodyn_cmd::train_cmd(&data, Variant::Full, "smoke", Some(12), 1, &run).unwrap();
     assert_eq!(info.config.updates, 12);
     assert!(run.join("weights.safetensors").exists());
     let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
@@ -46,7 +46,10 @@ fn collect_train_eval_writes_what_the_issue_names() {
     let json: Value = serde_json::to_value(&report).unwrap();
     assert_eq!(json["variant"], "full");
     for key in ["m", "iz", "lf", "lr", "cf", "cr", "delta_max"] {
-        assert!(json["in_dist"]["rel_err_per_param"][key].as_f64().unwrap() >= 0.0, "{key}");
+        assert!(
+            json["in_dist"]["rel_err_per_param"][key].as_f64().unwrap() >= 0.0,
+            "{key}"
+        );
     }
     for path in [
         "/in_dist/rel_err_mean",
@@ -72,15 +75,20 @@ fn collect_train_eval_writes_what_the_issue_names() {
 #[test]
 fn bad_inputs_are_clear_errors() {
     let dir = scratch("bad");
-    assert!(Variant::parse("tiny").unwrap_err().contains("full, no-ode or single-step"));
+    assert!(Variant::parse("tiny")
+        .unwrap_err()
+        .contains("full, no-ode or single-step"));
     let missing = egodyn_cmd::load_data(&dir.join("nope.safetensors")).unwrap_err();
     assert!(format!("{missing:#}").contains("nope.safetensors"));
     let broken = dir.join("broken.safetensors");
     std::fs::write(&broken, b"not a safetensors file").unwrap();
     let err = egodyn_cmd::load_data(&broken).unwrap_err();
     assert!(format!("{err:#}").contains("ego-dynamics data"), "{err:#}");
-    let err = egodyn_cmd::train_cmd(&broken, Variant::Full, "huge", None, 0, &dir.join("r"))
-        .unwrap_err();
-    assert!(format!("{err:#}").contains("unknown preset `huge`"), "{err:#}");
+    let err =
+        egodyn_cmd::train_cmd(&broken, Variant::Full, "huge", None, 0, &dir.join("r")).unwrap_err();
+    assert!(
+        format!("{err:#}").contains("unknown preset `huge`"),
+        "{err:#}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -7,8 +7,8 @@
 
 use candle_core::{Result, Tensor, D};
 
-use super::nn::{atan, Activation, Gru, Linear, Mlp, Params};
 use super::{EgoDynConfig, Encoded, Normaliser, ACTION_DIM, STATE_DIM, THETA_DIM};
+use crate::nn::{atan, Activation, Gru, Linear, Mlp, Params};
 
 /// Number of physics features.
 pub const PHYS_DIM: usize = 6;

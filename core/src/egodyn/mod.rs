@@ -20,7 +20,6 @@
 pub mod data;
 pub mod encoder;
 pub mod loss;
-pub mod nn;
 pub mod ode;
 pub mod online;
 pub mod predictor;
@@ -32,8 +31,8 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
+pub use crate::nn::Params;
 use crate::sim::fleet::{self, Theta};
-pub use nn::Params;
 
 /// Number of chassis parameters θ = [m, Iz, lf, lr, Cf, Cr, δmax].
 pub const THETA_DIM: usize = 7;

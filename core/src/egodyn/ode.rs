@@ -89,8 +89,8 @@ pub fn bicycle_step(
     for _ in 0..substeps {
         let delta = steer.mul(&steer_gain(&vx)?)?.mul(&p.delta_max)?;
         let vx_floor = vx.maximum(SLIP_SPEED_FLOOR)?;
-        let alpha_f = (&delta - super::nn::atan(&(&vy + w.mul(&p.lf)?)?.div(&vx_floor)?)?)?;
-        let alpha_r = super::nn::atan(&(&vy - w.mul(&p.lr)?)?.div(&vx_floor)?)?.neg()?;
+        let alpha_f = (&delta - crate::nn::atan(&(&vy + w.mul(&p.lf)?)?.div(&vx_floor)?)?)?;
+        let alpha_r = crate::nn::atan(&(&vy - w.mul(&p.lr)?)?.div(&vx_floor)?)?.neg()?;
         let forces = tire.force(
             &Tensor::cat(&[&alpha_f, &alpha_r], 0)?,
             &Tensor::cat(&[&vx, &vx], 0)?,

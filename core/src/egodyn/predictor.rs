@@ -6,10 +6,10 @@
 
 use candle_core::{Result, Tensor, D};
 
-use super::nn::{Activation, Mlp, Params};
 use super::ode::{bicycle_step, OdeParams};
 use super::tire::NeuralTire;
 use super::{EgoDynConfig, Normaliser, ACTION_DIM, STATE_DIM};
+use crate::nn::{Activation, Mlp, Params};
 
 pub struct Predictor {
     pub tire: Option<NeuralTire>,

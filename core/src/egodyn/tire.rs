@@ -8,7 +8,7 @@
 
 use candle_core::{Result, Tensor, D};
 
-use super::nn::{Activation, Mlp, Params};
+use crate::nn::{Activation, Mlp, Params};
 
 /// Slip-angle scale (rad) of the MLP input and of its output force unit C·α.
 const SLIP_SCALE: f64 = 0.1;

@@ -13,12 +13,14 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 /// How a new weight is initialised.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub enum Init {
     /// Uniform in ±1/√fan_in (PyTorch's default for linear layers).
     FanIn(usize),
     Zeros,
     Const(f32),
+    /// Exactly these values, in row-major order.
+    Values(Vec<f32>),
 }
 
 struct Store {
@@ -106,6 +108,13 @@ impl Params {
                 let data: Vec<f32> = match init {
                     Init::Zeros => vec![0.0; n],
                     Init::Const(c) => vec![c; n],
+                    Init::Values(v) if v.len() == n => v,
+                    Init::Values(v) => {
+                        return Err(candle_core::Error::Msg(format!(
+                            "`{full}`: {} initial values for {n} entries",
+                            v.len()
+                        )))
+                    }
                     Init::FanIn(fan_in) => {
                         let bound = 1.0 / (fan_in.max(1) as f32).sqrt();
                         (0..n)
@@ -142,15 +151,27 @@ impl Linear {
         } else {
             Init::FanIn(inputs)
         };
-        let bias_init = if zero {
-            Init::Zeros
-        } else {
-            Init::FanIn(inputs)
-        };
+        Self::custom(p, inputs, outputs, init.clone(), init)
+    }
+
+    /// A layer with explicit initialisations of its weight and bias.
+    pub fn custom(
+        p: &Params,
+        inputs: usize,
+        outputs: usize,
+        weight: Init,
+        bias: Init,
+    ) -> Result<Self> {
         Ok(Self {
-            weight: p.get(&[outputs, inputs], "weight", init)?,
-            bias: p.get(&[outputs], "bias", bias_init)?,
+            weight: p.get(&[outputs, inputs], "weight", weight)?,
+            bias: p.get(&[outputs], "bias", bias)?,
         })
+    }
+
+    /// A layer whose weight starts at zero and whose bias starts at `bias`.
+    pub fn zero_with_bias(p: &Params, inputs: usize, bias: Vec<f32>) -> Result<Self> {
+        let outputs = bias.len();
+        Self::custom(p, inputs, outputs, Init::Zeros, Init::Values(bias))
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -216,6 +237,15 @@ impl Mlp {
         }
         Ok(h)
     }
+}
+
+/// Layer normalisation over the last dimension without affine parameters, composed from ops
+/// that keep their gradients (candle's fused LayerNorm drops them).
+pub fn layer_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
+    let mean = x.mean_keepdim(candle_core::D::Minus1)?;
+    let centred = x.broadcast_sub(&mean)?;
+    let var = centred.sqr()?.mean_keepdim(candle_core::D::Minus1)?;
+    centred.broadcast_div(&(var + eps)?.sqrt()?)
 }
 
 /// σ(x) = (1 + tanh(x/2)) / 2, composed so that it keeps its gradient.
