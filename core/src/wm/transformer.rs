@@ -215,7 +215,9 @@ pub struct Transformer {
 
 impl Transformer {
     pub fn new(p: &Params, config: TransformerConfig) -> Result<Self> {
-        if config.width % config.heads != 0 || (config.width / config.heads) % 2 != 0 {
+        if !config.width.is_multiple_of(config.heads)
+            || !(config.width / config.heads).is_multiple_of(2)
+        {
             return Err(candle_core::Error::Msg(format!(
                 "transformer: width {} must split into {} heads of even size",
                 config.width, config.heads
