@@ -384,3 +384,156 @@ fn tokenizer_overfits_a_tiny_batch_through_straight_through_samples() {
     // Measured: 578 → 59 (×0.10) in 60 updates.
     assert!(last < 0.2 * first, "reconstruction {first} → {last}");
 }
+
+const STEPS: usize = 40;
+
+fn wm_batch(
+    config: &dynadreamer_core::wm::model::WmConfig,
+    psi: Option<Tensor>,
+) -> dynadreamer_core::wm::model::WmBatch {
+    let (b, t, size) = (config.batch, config.seq_len, config.tokenizer.image);
+    let images = bev_batch(size, b * t)
+        .reshape((b, t, 3, size, size))
+        .unwrap();
+    let actions = randn(&[b, t, 2], 30);
+    let rewards: Vec<f32> = (0..b * t).map(|i| (i % 5) as f32 * 0.3 - 0.2).collect();
+    let mut cont = vec![1.0f32; b * t];
+    cont[b * t - 1] = 0.0;
+    dynadreamer_core::wm::model::WmBatch {
+        images,
+        actions,
+        rewards,
+        continues: Tensor::from_vec(cont, (b, t), &Device::Cpu).unwrap(),
+        psi,
+    }
+}
+
+#[test]
+fn smoke_world_model_overfits_a_fixed_batch_and_sends_no_gradient_into_psi() {
+    use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+    use dynadreamer_core::wm::model::{WmConfig, WmVariant, WorldModel};
+    for variant in [
+        WmVariant::Dynadreamer,
+        WmVariant::Storm,
+        WmVariant::NoModulation,
+    ] {
+        let config = WmConfig {
+            variant,
+            ..WmConfig::smoke()
+        };
+        let params = Params::seeded(5, &Device::Cpu);
+        let wm = WorldModel::new(&params, config.clone()).unwrap();
+        let psi = candle_core::Var::from_tensor(&randn(
+            &[config.batch, config.seq_len, config.context],
+            31,
+        ))
+        .unwrap();
+        let batch = wm_batch(&config, Some(psi.as_tensor().clone()));
+        let vars: Vec<_> = params.vars().into_values().collect();
+        let mut opt = AdamW::new(
+            vars,
+            ParamsAdamW {
+                lr: 2e-3,
+                weight_decay: 0.0,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let mut totals = Vec::new();
+        for step in 0..STEPS {
+            let l = wm.losses(&batch, &mut rng).unwrap();
+            totals.push(l.total.to_scalar::<f32>().unwrap());
+            let grads = l.total.backward().unwrap();
+            assert!(
+                grads.get(psi.as_tensor()).is_none(),
+                "{variant:?}: gradient reached ψ"
+            );
+            if step == 1 {
+                // After one update every zero-initialised layer has moved off zero.
+                for (name, var) in params.vars() {
+                    let g = grads
+                        .get(var.as_tensor())
+                        .unwrap_or_else(|| panic!("{variant:?}: no gradient for {name}"));
+                    let n = g
+                        .sqr()
+                        .unwrap()
+                        .sum_all()
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap();
+                    assert!(n > 0.0, "{variant:?}: zero gradient for {name}");
+                }
+            }
+            opt.step(&grads).unwrap();
+        }
+        let (first, last) = (totals[0], totals[totals.len() - 1]);
+        eprintln!("{variant:?}: world-model loss {first} → {last}");
+        assert!(last < 0.5 * first, "{variant:?}: loss {first} → {last}");
+    }
+}
+
+#[test]
+fn imagination_rolls_out_with_the_ego_dynamics_update_and_is_deterministic() {
+    use dynadreamer_core::egodyn::{EgoDynConfig, EgoDynamics, Normaliser};
+    use dynadreamer_core::wm::model::{WmConfig, WorldModel};
+    let config = WmConfig::smoke();
+    let params = Params::seeded(7, &Device::Cpu);
+    let wm = WorldModel::new(&params, config.clone()).unwrap();
+    let ego = EgoDynamics::new(
+        EgoDynConfig::smoke(),
+        Normaliser::from_fleet([5.0, 0.3, 1.0, 1.5, 0.15, 0.5]),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let (b, k, horizon) = (3, 4, 6);
+    let frames = bev_batch(64, b * k).reshape((b, k, 3, 64, 64)).unwrap();
+    let actions = randn(&[b, k, 2], 40);
+    let window = ego.config.window;
+    let states = randn(&[b, window, 6], 41).affine(2.0, 8.0).unwrap();
+    let ego_actions = randn(&[b, window, 2], 42);
+    let run = |seed: u64| {
+        let mut ctx = ego.imagination_start(&states, &ego_actions).unwrap();
+        let psi = ctx.psi.unsqueeze(1).unwrap().repeat((1, k, 1)).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut steps = 0;
+        let out = wm
+            .imagine(
+                &frames,
+                &actions,
+                Some(&psi),
+                horizon,
+                &mut rng,
+                |h, _z| h.narrow(1, 0, 2).unwrap().tanh(),
+                |_psi, a, alive| {
+                    steps += 1;
+                    ctx = ego.imagine_step(&ctx, a, Some(alive))?;
+                    Ok(ctx.psi.clone())
+                },
+            )
+            .unwrap();
+        assert_eq!(steps, horizon);
+        out
+    };
+    let a = run(1);
+    assert_eq!(a.hidden.len(), horizon);
+    assert_eq!(a.hidden[0].dims(), [b, config.width]);
+    assert_eq!(a.latents[0].dims(), [b, config.tokenizer.latent()]);
+    for t in 1..horizon {
+        let (prev, now) = (
+            a.alive[t - 1].to_vec1::<f32>().unwrap(),
+            a.alive[t].to_vec1::<f32>().unwrap(),
+        );
+        assert!(
+            now.iter().zip(&prev).all(|(n, p)| n <= p),
+            "alive never comes back"
+        );
+    }
+    let b2 = run(1);
+    for t in 0..horizon {
+        assert_eq!(
+            a.rewards[t].to_vec1::<f32>().unwrap(),
+            b2.rewards[t].to_vec1::<f32>().unwrap()
+        );
+    }
+}

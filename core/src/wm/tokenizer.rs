@@ -149,6 +149,6 @@ impl Tokenizer {
     /// Σ over pixels and channels of (x̂ − x)², averaged over the batch.
     pub fn reconstruction_loss(&self, decoded: &Tensor, images: &Tensor) -> Result<Tensor> {
         let batch = images.dim(0)?;
-        ((decoded - images)?.sqr()?.sum_all()? / batch as f64)
+        (decoded - images)?.sqr()?.sum_all()? / batch as f64
     }
 }

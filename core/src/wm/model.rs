@@ -1,0 +1,397 @@
+//! The world model (paper Eq. `eq:wm-loss`, Eq. `eq:dd-loss`; DESIGN.md §5): tokenizer,
+//! token stem [z_t, a_t] → two-layer MLP with LayerNorm, the causal Transformer, and heads on
+//! h_t for the prior of z_{t+1}, the reward r_t (symlog two-hot) and the continuation flag.
+//! ψ enters detached (stop-gradient): through AdaLN/PreMod for DynaDreamer, concatenated at the
+//! stem for `no-modulation`, not at all for `storm` and `vd-storm`.
+
+use candle_core::{Result, Tensor, D};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::dist::{kl_losses, straight_through_sample, two_hot_loss, unimix_probs, TwoHot};
+use super::tokenizer::{Tokenizer, TokenizerConfig};
+use super::transformer::{BlockKind, KvCache, Transformer, TransformerConfig};
+use crate::nn::{layer_norm, Activation, Linear, Mlp, Params};
+
+/// Which world model the same code builds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WmVariant {
+    /// AdaLN + RoPE + PreMod conditioned on ψ.
+    Dynadreamer,
+    /// STORM: post-LN blocks, absolute positions, no ψ.
+    Storm,
+    /// ψ concatenated at the stem, STORM blocks and absolute positions.
+    NoModulation,
+    /// STORM's world model; ψ exists for the agent only.
+    VdStorm,
+}
+
+impl WmVariant {
+    pub fn parse(name: &str) -> std::result::Result<Self, String> {
+        match name {
+            "dynadreamer" => Ok(Self::Dynadreamer),
+            "storm" => Ok(Self::Storm),
+            "no-modulation" => Ok(Self::NoModulation),
+            "vd-storm" => Ok(Self::VdStorm),
+            other => Err(format!(
+                "unknown world-model variant `{other}`; choose dynadreamer, storm, no-modulation or vd-storm"
+            )),
+        }
+    }
+
+    fn block(&self) -> BlockKind {
+        match self {
+            Self::Dynadreamer => BlockKind::Modulated,
+            _ => BlockKind::PostNorm,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WmConfig {
+    pub variant: WmVariant,
+    pub tokenizer: TokenizerConfig,
+    pub layers: usize,
+    pub width: usize,
+    pub heads: usize,
+    /// Sequence length T of a training batch (and the longest context).
+    pub seq_len: usize,
+    pub batch: usize,
+    /// |ψ|.
+    pub context: usize,
+    pub unimix: f64,
+    pub free_bits: f64,
+    pub beta_dyn: f64,
+    pub beta_rep: f64,
+    pub learning_rate: f64,
+    pub reward_bins: usize,
+}
+
+impl WmConfig {
+    /// STORM's sizes: 2 layers, width 512, 8 heads, 128 × 128 BEV, batch 16 × 64.
+    pub fn paper() -> Self {
+        Self {
+            variant: WmVariant::Dynadreamer,
+            tokenizer: TokenizerConfig {
+                image: 128,
+                channels: 32,
+                groups: 32,
+                classes: 32,
+            },
+            layers: 2,
+            width: 512,
+            heads: 8,
+            seq_len: 64,
+            batch: 16,
+            context: 32,
+            unimix: 0.01,
+            free_bits: 1.0,
+            beta_dyn: 0.5,
+            beta_rep: 0.1,
+            learning_rate: 1e-4,
+            reward_bins: 255,
+        }
+    }
+
+    /// 64 × 64 BEV and a smaller batch: about a second per update on this machine.
+    pub fn cpu() -> Self {
+        Self {
+            tokenizer: TokenizerConfig {
+                image: 64,
+                channels: 32,
+                groups: 32,
+                classes: 32,
+            },
+            width: 256,
+            heads: 4,
+            seq_len: 32,
+            batch: 8,
+            ..Self::paper()
+        }
+    }
+
+    /// Seconds, for tests.
+    pub fn smoke() -> Self {
+        Self {
+            tokenizer: TokenizerConfig {
+                image: 64,
+                channels: 4,
+                groups: 8,
+                classes: 8,
+            },
+            layers: 1,
+            width: 32,
+            heads: 2,
+            seq_len: 8,
+            batch: 2,
+            context: 8,
+            reward_bins: 31,
+            learning_rate: 1e-3,
+            ..Self::paper()
+        }
+    }
+
+    fn transformer(&self) -> TransformerConfig {
+        TransformerConfig {
+            layers: self.layers,
+            width: self.width,
+            heads: self.heads,
+            ffn: 4 * self.width,
+            max_len: self.seq_len.max(64),
+            context: self.context,
+            block: self.variant.block(),
+        }
+    }
+}
+
+/// A training batch of sequences, all f32.
+pub struct WmBatch {
+    /// (B, T, 3, H, W) in [0, 1].
+    pub images: Tensor,
+    /// (B, T, 2).
+    pub actions: Tensor,
+    /// (B, T): reward after a_t.
+    pub rewards: Vec<f32>,
+    /// (B, T): 1 where the episode continues after step t.
+    pub continues: Tensor,
+    /// ψ_t (B, T, |ψ|), already detached; ignored by `storm` and `vd-storm`.
+    pub psi: Option<Tensor>,
+}
+
+/// Named world-model losses.
+pub struct WmLosses {
+    pub total: Tensor,
+    pub reconstruction: Tensor,
+    pub reward: Tensor,
+    pub continuation: Tensor,
+    pub dynamics: Tensor,
+    pub representation: Tensor,
+    /// Mean KL(posterior ‖ prior) before free bits, for reporting.
+    pub kl: Tensor,
+}
+
+pub struct WorldModel {
+    pub config: WmConfig,
+    pub tokenizer: Tokenizer,
+    stem_in: Linear,
+    stem_out: Linear,
+    pub transformer: Transformer,
+    prior_head: Linear,
+    reward_head: Mlp,
+    continue_head: Mlp,
+    pub two_hot: TwoHot,
+}
+
+impl WorldModel {
+    pub fn new(p: &Params, config: WmConfig) -> Result<Self> {
+        let latent = config.tokenizer.latent();
+        let stem_inputs = latent
+            + 2
+            + if config.variant == WmVariant::NoModulation {
+                config.context
+            } else {
+                0
+            };
+        let d = config.width;
+        Ok(Self {
+            tokenizer: Tokenizer::new(&p.pp("tokenizer"), config.tokenizer.clone())?,
+            stem_in: Linear::new(&p.pp("stem.0"), stem_inputs, d, false)?,
+            stem_out: Linear::new(&p.pp("stem.1"), d, d, false)?,
+            transformer: Transformer::new(&p.pp("transformer"), config.transformer())?,
+            prior_head: Linear::new(&p.pp("prior_head"), d, latent, false)?,
+            reward_head: Mlp::new(
+                &p.pp("reward_head"),
+                &[d, d, config.reward_bins],
+                Activation::Silu,
+                true,
+            )?,
+            continue_head: Mlp::new(&p.pp("continue_head"), &[d, d, 1], Activation::Silu, false)?,
+            two_hot: TwoHot::new(config.reward_bins, 20.0),
+            config,
+        })
+    }
+
+    /// Tokens e_t (B, T, width) of latents z (B, T, latent), actions (B, T, 2) and ψ.
+    pub fn embed(&self, z: &Tensor, actions: &Tensor, psi: Option<&Tensor>) -> Result<Tensor> {
+        let input = match (self.config.variant, psi) {
+            (WmVariant::NoModulation, Some(psi)) => Tensor::cat(&[z, actions, psi], D::Minus1)?,
+            (WmVariant::NoModulation, None) => {
+                return Err(candle_core::Error::Msg(
+                    "world model: no-modulation needs ψ".into(),
+                ))
+            }
+            _ => Tensor::cat(&[z, actions], D::Minus1)?,
+        };
+        let h = layer_norm(&self.stem_in.forward(&input)?, 1e-5)?.silu()?;
+        layer_norm(&self.stem_out.forward(&h)?, 1e-5)
+    }
+
+    /// ψ as the transformer takes it (only DynaDreamer's blocks read it).
+    fn block_psi<'a>(&self, psi: Option<&'a Tensor>) -> Option<&'a Tensor> {
+        match self.config.variant {
+            WmVariant::Dynadreamer => psi,
+            _ => None,
+        }
+    }
+
+    /// Runs tokens through the transformer after `cache`.
+    pub fn sequence(
+        &self,
+        tokens: &Tensor,
+        psi: Option<&Tensor>,
+        cache: &mut KvCache,
+    ) -> Result<Tensor> {
+        self.transformer.forward(tokens, self.block_psi(psi), cache)
+    }
+
+    /// Prior probabilities of z_{t+1} (…, groups, classes) from h_t.
+    pub fn prior(&self, h: &Tensor) -> Result<Tensor> {
+        let c = &self.config.tokenizer;
+        let mut shape = h.dims().to_vec();
+        shape.pop();
+        shape.extend([c.groups, c.classes]);
+        unimix_probs(
+            &self.prior_head.forward(h)?.reshape(shape)?,
+            self.config.unimix,
+        )
+    }
+
+    /// Predicted reward (symexp of the two-hot mean) and continuation probability from h.
+    pub fn reward_and_continue(&self, h: &Tensor) -> Result<(Tensor, Tensor)> {
+        let reward = self.two_hot.decode_logits(&self.reward_head.forward(h)?)?;
+        let cont = crate::nn::sigmoid(&self.continue_head.forward(h)?.squeeze(D::Minus1)?)?;
+        Ok((reward, cont))
+    }
+
+    /// Eq. `eq:wm-loss` on a batch.
+    pub fn losses(&self, batch: &WmBatch, rng: &mut ChaCha8Rng) -> Result<WmLosses> {
+        let (b, t, ch, hgt, wid) = batch.images.dims5()?;
+        let c = &self.config.tokenizer;
+        let frames = batch.images.reshape((b * t, ch, hgt, wid))?;
+        let posterior = unimix_probs(&self.tokenizer.encode(&frames)?, self.config.unimix)?;
+        let z = straight_through_sample(&posterior, rng)?.reshape((b * t, c.latent()))?;
+        let decoded = self.tokenizer.decode(&z)?;
+        let reconstruction = self.tokenizer.reconstruction_loss(&decoded, &frames)?;
+        let z = z.reshape((b, t, c.latent()))?;
+        let psi = batch.psi.as_ref().map(Tensor::detach);
+        let tokens = self.embed(&z, &batch.actions, psi.as_ref())?;
+        let h = self.sequence(&tokens, psi.as_ref(), &mut KvCache::new())?;
+        // Prior from h_t against the posterior of t + 1.
+        let prior = self.prior(&h.narrow(1, 0, t - 1)?)?;
+        let post_next = posterior
+            .reshape((b, t, c.groups, c.classes))?
+            .narrow(1, 1, t - 1)?;
+        let (dynamics, representation, kl) = kl_losses(&post_next, &prior, self.config.free_bits)?;
+        let reward_targets = self.two_hot.encode_batch(&batch.rewards, h.device())?;
+        let reward_logits = self
+            .reward_head
+            .forward(&h)?
+            .reshape((b * t, self.config.reward_bins))?;
+        let reward = two_hot_loss(&reward_logits, &reward_targets)?;
+        let logit = self.continue_head.forward(&h)?.squeeze(D::Minus1)?;
+        // Binary cross-entropy with logits: softplus(x) − y·x, softplus(x) = relu(x) +
+        // ln(1 + e^{−|x|}) so that it cannot overflow.
+        let softplus = (logit.relu()? + (logit.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+        let continuation = (softplus - batch.continues.mul(&logit)?)?.mean_all()?;
+        let total = reconstruction.add(&reward)?.add(&continuation)?;
+        let total = total.add(&dynamics.affine(self.config.beta_dyn, 0.0)?)?;
+        let total = total.add(&representation.affine(self.config.beta_rep, 0.0)?)?;
+        Ok(WmLosses {
+            total,
+            reconstruction,
+            reward,
+            continuation,
+            dynamics,
+            representation,
+            kl,
+        })
+    }
+}
+
+/// One imagined rollout (Algorithm `alg:dd-combined`, imagination part), every tensor detached.
+pub struct Imagined {
+    /// h_{t−1} the actor saw at each step, (H, B, width).
+    pub hidden: Vec<Tensor>,
+    /// z_t sampled from the prior, (H, B, latent).
+    pub latents: Vec<Tensor>,
+    /// a_t, (H, B, 2).
+    pub actions: Vec<Tensor>,
+    /// Predicted reward and continuation after each action, (H, B).
+    pub rewards: Vec<Tensor>,
+    pub continues: Vec<Tensor>,
+    /// ν_t of each step (1 while the sample has not been predicted to terminate), (H, B).
+    pub alive: Vec<Tensor>,
+}
+
+impl WorldModel {
+    /// Imagines `horizon` steps from real context frames (B, K_ctx, 3, H, W) and actions
+    /// (B, K_ctx, 2) with ψ of the context (B, K_ctx, |ψ|). The actor `policy(h, z)` picks each
+    /// action; `next_psi(ψ_t, a_t, ν_t)` returns ψ_{t+1} (the ego-dynamics update of Eq.
+    /// `eq:online-ctx`, holding ψ where ν = 0). Each step adds one token to the KV cache.
+    pub fn imagine(
+        &self,
+        frames: &Tensor,
+        actions: &Tensor,
+        psi: Option<&Tensor>,
+        horizon: usize,
+        rng: &mut ChaCha8Rng,
+        mut policy: impl FnMut(&Tensor, &Tensor) -> Result<Tensor>,
+        mut next_psi: impl FnMut(&Tensor, &Tensor, &Tensor) -> Result<Tensor>,
+    ) -> Result<Imagined> {
+        let (b, k, ch, hgt, wid) = frames.dims5()?;
+        let c = &self.config.tokenizer;
+        let posterior = unimix_probs(
+            &self
+                .tokenizer
+                .encode(&frames.reshape((b * k, ch, hgt, wid))?)?,
+            self.config.unimix,
+        )?;
+        let z = straight_through_sample(&posterior, rng)?
+            .reshape((b, k, c.latent()))?
+            .detach();
+        let mut cache = KvCache::new();
+        let tokens = self.embed(&z, actions, psi)?;
+        let h_all = self.sequence(&tokens, psi, &mut cache)?;
+        let mut h = h_all.narrow(1, k - 1, 1)?.squeeze(1)?.detach();
+        let mut psi_t = psi
+            .map(|p| p.narrow(1, k - 1, 1).and_then(|x| x.squeeze(1)))
+            .transpose()?;
+        let mut alive = Tensor::ones(b, candle_core::DType::F32, frames.device())?;
+        let mut out = Imagined {
+            hidden: Vec::new(),
+            latents: Vec::new(),
+            actions: Vec::new(),
+            rewards: Vec::new(),
+            continues: Vec::new(),
+            alive: Vec::new(),
+        };
+        for _ in 0..horizon {
+            let prior = self.prior(&h)?;
+            let z = straight_through_sample(&prior, rng)?
+                .reshape((b, c.latent()))?
+                .detach();
+            let action = policy(&h, &z)?.detach();
+            out.hidden.push(h.clone());
+            out.latents.push(z.clone());
+            out.actions.push(action.clone());
+            out.alive.push(alive.clone());
+            let token_psi = psi_t.as_ref().map(|p| p.unsqueeze(1)).transpose()?;
+            let token = self.embed(&z.unsqueeze(1)?, &action.unsqueeze(1)?, token_psi.as_ref())?;
+            h = self
+                .sequence(&token, token_psi.as_ref(), &mut cache)?
+                .squeeze(1)?
+                .detach();
+            let (reward, cont) = self.reward_and_continue(&h)?;
+            out.rewards.push(reward.detach());
+            out.continues.push(cont.detach());
+            // ν_{t+1} = ν_t · 1[ĉ_{t+1} ≥ ½]; ψ is refreshed only for live samples.
+            if let Some(p) = &psi_t {
+                psi_t = Some(next_psi(p, &action, &alive.unsqueeze(1)?)?.detach());
+            }
+            alive = alive.mul(&cont.ge(0.5)?.to_dtype(candle_core::DType::F32)?)?;
+        }
+        Ok(out)
+    }
+}
