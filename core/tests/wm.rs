@@ -499,9 +499,11 @@ fn imagination_rolls_out_with_the_ego_dynamics_update_and_is_deterministic() {
         let mut steps = 0;
         let out = wm
             .imagine(
-                &frames,
-                &actions,
-                Some(&psi),
+                dynadreamer_core::wm::model::WarmUp {
+                    frames: &frames,
+                    actions: &actions,
+                    psi: Some(&psi),
+                },
                 horizon,
                 &mut rng,
                 |h, _z| h.narrow(1, 0, 2).unwrap().tanh(),

@@ -310,6 +310,15 @@ impl WorldModel {
     }
 }
 
+/// The real warm-up context an imagination starts from: frames (B, K_ctx, 3, H, W), actions
+/// (B, K_ctx, 2) and ψ (B, K_ctx, |ψ|).
+#[derive(Clone, Copy)]
+pub struct WarmUp<'a> {
+    pub frames: &'a Tensor,
+    pub actions: &'a Tensor,
+    pub psi: Option<&'a Tensor>,
+}
+
 /// One imagined rollout (Algorithm `alg:dd-combined`, imagination part), every tensor detached.
 pub struct Imagined {
     /// h_{t−1} the actor saw at each step, (H, B, width).
@@ -326,20 +335,22 @@ pub struct Imagined {
 }
 
 impl WorldModel {
-    /// Imagines `horizon` steps from real context frames (B, K_ctx, 3, H, W) and actions
-    /// (B, K_ctx, 2) with ψ of the context (B, K_ctx, |ψ|). The actor `policy(h, z)` picks each
+    /// Imagines `horizon` steps from a real warm-up context. The actor `policy(h, z)` picks each
     /// action; `next_psi(ψ_t, a_t, ν_t)` returns ψ_{t+1} (the ego-dynamics update of Eq.
     /// `eq:online-ctx`, holding ψ where ν = 0). Each step adds one token to the KV cache.
     pub fn imagine(
         &self,
-        frames: &Tensor,
-        actions: &Tensor,
-        psi: Option<&Tensor>,
+        start: WarmUp<'_>,
         horizon: usize,
         rng: &mut ChaCha8Rng,
         mut policy: impl FnMut(&Tensor, &Tensor) -> Result<Tensor>,
         mut next_psi: impl FnMut(&Tensor, &Tensor, &Tensor) -> Result<Tensor>,
     ) -> Result<Imagined> {
+        let WarmUp {
+            frames,
+            actions,
+            psi,
+        } = start;
         let (b, k, ch, hgt, wid) = frames.dims5()?;
         let c = &self.config.tokenizer;
         let posterior = unimix_probs(
