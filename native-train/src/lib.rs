@@ -3,4 +3,5 @@
 
 pub mod egodyn_cmd;
 pub mod fleet_cmd;
+pub mod wm_cmd;
 pub mod world_cmd;

@@ -135,6 +135,16 @@ enum EgodynCommand {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Milliseconds per world-model update and imagination batch, parameters, GFLOP/s.
+    Wm {
+        /// paper | cpu | smoke
+        #[arg(long, default_value = "cpu")]
+        preset: String,
+        #[arg(long, default_value_t = 3)]
+        updates: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Env steps per second on one thread, with and without BEV rendering.
     Sim {
         #[arg(long, default_value = "urban")]
@@ -236,6 +246,24 @@ fn main() -> Result<()> {
                 for (v, c, o, t) in &report.failures {
                     println!("  {v}: {c} collisions, {o} out of lane, {t} timeouts");
                 }
+            }
+        }
+        Command::Bench {
+            what:
+                BenchCommand::Wm {
+                    preset,
+                    updates,
+                    json,
+                },
+        } => {
+            let r = dynadreamer_train::wm_cmd::bench_wm(&preset, updates)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "world model `{}` ({} params, batch {}×{}, {}²): {:.0} ms per update, {:.0} ms per imagination batch (16 steps), {:.1} GFLOP/s of a {:.1} GFLOP/s matmul peak",
+                    r.preset, r.params, r.batch, r.seq_len, r.image, r.ms_per_update, r.ms_per_imagination, r.gflops_per_sec, r.peak_gflops_per_sec
+                );
             }
         }
         Command::Bench {

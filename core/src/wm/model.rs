@@ -106,8 +106,8 @@ impl WmConfig {
             },
             width: 256,
             heads: 4,
-            seq_len: 32,
-            batch: 8,
+            seq_len: 16,
+            batch: 4,
             ..Self::paper()
         }
     }
