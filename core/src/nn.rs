@@ -310,3 +310,35 @@ impl Gru {
         Ok(h)
     }
 }
+
+/// Names of the variables that received no gradient, or an all-zero one, in `grads`: candle's
+/// fused ops silently cut the graph, so every model keeps a test that this list is empty.
+pub fn missing_gradients(
+    vars: &BTreeMap<String, Var>,
+    grads: &candle_core::backprop::GradStore,
+) -> Result<Vec<String>> {
+    let mut missing = Vec::new();
+    for (name, var) in vars {
+        let norm = match grads.get(var.as_tensor()) {
+            Some(g) => g.sqr()?.sum_all()?.to_scalar::<f32>()?,
+            None => 0.0,
+        };
+        if norm == 0.0 {
+            missing.push(name.clone());
+        }
+    }
+    Ok(missing)
+}
+
+/// The paper's Adam: candle's AdamW with its default weight decay (0.01) turned off.
+pub fn adam(vars: impl IntoIterator<Item = Var>, learning_rate: f64) -> Result<candle_nn::AdamW> {
+    use candle_nn::Optimizer;
+    candle_nn::AdamW::new(
+        vars.into_iter().collect(),
+        candle_nn::ParamsAdamW {
+            lr: learning_rate,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )
+}

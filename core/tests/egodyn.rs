@@ -191,19 +191,11 @@ fn every_parameter_receives_a_gradient_once_the_zero_layers_have_moved() {
         let batch = data.batch(&idx, c.window, c.k_pred, m.device()).unwrap();
         let (losses, _) = m.losses(&batch).unwrap();
         let grads = losses.total.backward().unwrap();
-        for (name, var) in m.vars() {
-            let g = grads
-                .get(var.as_tensor())
-                .unwrap_or_else(|| panic!("{variant:?}: no gradient for {name}"));
-            let norm = g
-                .sqr()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            assert!(norm > 0.0, "{variant:?}: zero gradient for {name}");
-        }
+        let missing = dynadreamer_core::nn::missing_gradients(&m.vars(), &grads).unwrap();
+        assert!(
+            missing.is_empty(),
+            "{variant:?}: no gradient for {missing:?}"
+        );
     }
 }
 

@@ -218,19 +218,8 @@ fn every_transformer_parameter_receives_a_gradient() {
         let y = t.forward(&x, Some(&psi), &mut KvCache::new()).unwrap();
         let loss = (y * randn(&[2, 5, 32], 14)).unwrap().sum_all().unwrap();
         let grads = loss.backward().unwrap();
-        for (name, var) in params.vars() {
-            let g = grads
-                .get(var.as_tensor())
-                .unwrap_or_else(|| panic!("{block:?}: no gradient for {name}"));
-            let norm = g
-                .sqr()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            assert!(norm > 0.0, "{block:?}: zero gradient for {name}");
-        }
+        let missing = dynadreamer_core::nn::missing_gradients(&params.vars(), &grads).unwrap();
+        assert!(missing.is_empty(), "{block:?}: no gradient for {missing:?}");
     }
 }
 
@@ -348,7 +337,7 @@ fn tokenizer_shapes_at_64_and_128() {
 
 #[test]
 fn tokenizer_overfits_a_tiny_batch_through_straight_through_samples() {
-    use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+    use candle_nn::Optimizer;
     use dynadreamer_core::wm::tokenizer::{Tokenizer, TokenizerConfig};
     let params = Params::seeded(2, &Device::Cpu);
     let config = TokenizerConfig {
@@ -359,16 +348,7 @@ fn tokenizer_overfits_a_tiny_batch_through_straight_through_samples() {
     };
     let tok = Tokenizer::new(&params, config).unwrap();
     let images = bev_batch(64, 4);
-    let vars: Vec<_> = params.vars().into_values().collect();
-    let mut opt = AdamW::new(
-        vars,
-        ParamsAdamW {
-            lr: 2e-3,
-            weight_decay: 0.0,
-            ..Default::default()
-        },
-    )
-    .unwrap();
+    let mut opt = dynadreamer_core::nn::adam(params.vars().into_values(), 2e-3).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let mut losses = Vec::new();
     for _ in 0..60 {
@@ -410,7 +390,7 @@ fn wm_batch(
 
 #[test]
 fn smoke_world_model_overfits_a_fixed_batch_and_sends_no_gradient_into_psi() {
-    use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+    use candle_nn::Optimizer;
     use dynadreamer_core::wm::model::{WmConfig, WmVariant, WorldModel};
     for variant in [
         WmVariant::Dynadreamer,
@@ -429,16 +409,7 @@ fn smoke_world_model_overfits_a_fixed_batch_and_sends_no_gradient_into_psi() {
         ))
         .unwrap();
         let batch = wm_batch(&config, Some(psi.as_tensor().clone()));
-        let vars: Vec<_> = params.vars().into_values().collect();
-        let mut opt = AdamW::new(
-            vars,
-            ParamsAdamW {
-                lr: 2e-3,
-                weight_decay: 0.0,
-                ..Default::default()
-            },
-        )
-        .unwrap();
+        let mut opt = dynadreamer_core::nn::adam(params.vars().into_values(), 2e-3).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(6);
         let mut totals = Vec::new();
         for step in 0..STEPS {
@@ -451,19 +422,12 @@ fn smoke_world_model_overfits_a_fixed_batch_and_sends_no_gradient_into_psi() {
             );
             if step == 1 {
                 // After one update every zero-initialised layer has moved off zero.
-                for (name, var) in params.vars() {
-                    let g = grads
-                        .get(var.as_tensor())
-                        .unwrap_or_else(|| panic!("{variant:?}: no gradient for {name}"));
-                    let n = g
-                        .sqr()
-                        .unwrap()
-                        .sum_all()
-                        .unwrap()
-                        .to_scalar::<f32>()
-                        .unwrap();
-                    assert!(n > 0.0, "{variant:?}: zero gradient for {name}");
-                }
+                let missing =
+                    dynadreamer_core::nn::missing_gradients(&params.vars(), &grads).unwrap();
+                assert!(
+                    missing.is_empty(),
+                    "{variant:?}: no gradient for {missing:?}"
+                );
             }
             opt.step(&grads).unwrap();
         }

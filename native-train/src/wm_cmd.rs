@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use candle_nn::Optimizer;
 use dynadreamer_core::nn::Params;
 use dynadreamer_core::wm::model::{WarmUp, WmBatch, WmConfig, WorldModel};
 use rand::SeedableRng;
@@ -85,16 +85,8 @@ pub fn bench_wm(preset_name: &str, updates: usize) -> Result<WmBench> {
     let device = Device::Cpu;
     let params = Params::seeded(0, &device);
     let wm = WorldModel::new(&params, config.clone())?;
-    let vars: Vec<_> = params.vars().into_values().collect();
-    let count: usize = vars.iter().map(|v| v.elem_count()).sum();
-    let mut opt = AdamW::new(
-        vars,
-        ParamsAdamW {
-            lr: config.learning_rate,
-            weight_decay: 0.0,
-            ..Default::default()
-        },
-    )?;
+    let count: usize = params.vars().values().map(|v| v.elem_count()).sum();
+    let mut opt = dynadreamer_core::nn::adam(params.vars().into_values(), config.learning_rate)?;
     let (b, t, s) = (config.batch, config.seq_len, config.tokenizer.image);
     let images = Tensor::rand(0f32, 1.0, (b, t, 3, s, s), &device)?;
     let batch = WmBatch {

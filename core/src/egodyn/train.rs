@@ -2,7 +2,7 @@
 //! α_aux·L_aux + α_param·L_param with global-norm clipping, origins drawn from a seeded stream.
 
 use candle_core::{Result, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use candle_nn::{AdamW, Optimizer};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -30,14 +30,7 @@ pub struct Trainer {
 impl Trainer {
     pub fn new(model: EgoDynamics, data: &Dataset) -> Result<Self> {
         let vars: Vec<Var> = model.vars().into_values().collect();
-        let optimiser = AdamW::new(
-            vars.clone(),
-            ParamsAdamW {
-                lr: model.config.learning_rate,
-                weight_decay: 0.0,
-                ..Default::default()
-            },
-        )?;
+        let optimiser = crate::nn::adam(vars.clone(), model.config.learning_rate)?;
         let origins = data.origins();
         if origins.is_empty() {
             return Err(candle_core::Error::Msg(
