@@ -166,6 +166,7 @@ fn small_data() -> Dataset {
         6,
         3,
         Exploration::default(),
+        None,
         |_| {},
     )
     .unwrap()

@@ -89,8 +89,14 @@ pub struct CollectReport {
 const EVAL_SEED_OFFSET: u64 = 1_000_000;
 const ZERO_SHOT_SEED_OFFSET: u64 = 2_000_000;
 
-/// `egodyn collect`: `episodes` training episodes and a quarter as many of each evaluation set.
-pub fn collect_cmd(episodes: usize, out: &Path, seed: u64) -> Result<CollectReport> {
+/// `egodyn collect`: `episodes` training episodes and a quarter as many of each evaluation set,
+/// with the BEV frames at `bev` pixels if given (the world model's offline data).
+pub fn collect_cmd(
+    episodes: usize,
+    out: &Path,
+    seed: u64,
+    bev: Option<usize>,
+) -> Result<CollectReport> {
     let start = Instant::now();
     let (eval, zero) = eval_paths(out);
     let eval_episodes = (episodes / 4).max(1);
@@ -112,7 +118,7 @@ pub fn collect_cmd(episodes: usize, out: &Path, seed: u64) -> Result<CollectRepo
     let mut files = Vec::new();
     for (path, vehicle, n, s) in jobs {
         let mut bar = Progress::new(&format!("collect {}", path.display()), n);
-        let data = collect(&vehicle, n, s, Exploration::default(), |e| {
+        let data = collect(&vehicle, n, s, Exploration::default(), bev, |e| {
             bar.tick(e + 1, "")
         })?;
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {

@@ -96,6 +96,9 @@ enum EgodynCommand {
         out: String,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Also record the BEV at this size (64 or 128), for the world model.
+        #[arg(long)]
+        bev: Option<usize>,
     },
     /// Train the module; writes weights.safetensors, metrics.jsonl and run.json into DIR.
     Train {
@@ -307,8 +310,9 @@ fn egodyn(what: EgodynCommand) -> Result<()> {
             episodes,
             out,
             seed,
+            bev,
         } => {
-            let report = egodyn_cmd::collect_cmd(episodes, Path::new(&out), seed)?;
+            let report = egodyn_cmd::collect_cmd(episodes, Path::new(&out), seed, bev)?;
             for (path, episodes, steps) in &report.files {
                 println!("{path}: {episodes} episodes, {steps} steps");
             }

@@ -19,7 +19,7 @@ fn scratch(name: &str) -> PathBuf {
 fn collect_train_eval_writes_what_the_issue_names() {
     let dir = scratch("e2e");
     let data = dir.join("d.safetensors");
-    let report = egodyn_cmd::collect_cmd(8, &data, 5).unwrap();
+    let report = egodyn_cmd::collect_cmd(8, &data, 5, Some(64)).unwrap();
     assert_eq!(report.files.len(), 3);
     let (eval, zero) = egodyn_cmd::eval_paths(&data);
     assert!(data.exists() && eval.exists() && zero.exists());
@@ -30,6 +30,11 @@ fn collect_train_eval_writes_what_the_issue_names() {
         .iter()
         .all(|e| e.vehicle == "Fusorosa" || e.vehicle == "Microlino"));
     let train_data = egodyn_cmd::load_data(&data).unwrap();
+    // The BEV of every step is recorded for the world model, and rewards beside it.
+    assert_eq!(train_data.frame_size, 64);
+    assert_eq!(train_data.frames.len(), train_data.len() * 64 * 64 * 3);
+    assert_eq!(train_data.rewards.len(), train_data.len());
+    assert!(train_data.rewards.iter().any(|r| *r != 0.0));
     assert!(train_data
         .episodes
         .iter()

@@ -28,12 +28,17 @@ pub struct EpisodeInfo {
 }
 
 /// Logged driving: `states[i]` = x_i, `actions[i]` = the action executed at step i (zeros at an
-/// episode's last state), `valid[i]` = 0 for a state at or after a collision.
+/// episode's last state), `rewards[i]` = the reward that action earned (0 at the last state),
+/// `valid[i]` = 0 for a state at or after a collision; optionally the BEV seen at each step
+/// (`frame_size`² RGB u8 per step, for the world model).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Dataset {
     pub states: Vec<[f32; STATE_DIM]>,
     pub actions: Vec<[f32; ACTION_DIM]>,
+    pub rewards: Vec<f32>,
     pub valid: Vec<u8>,
+    pub frame_size: usize,
+    pub frames: Vec<u8>,
     pub episodes: Vec<EpisodeInfo>,
     episode_of: Vec<u32>,
 }
@@ -66,18 +71,21 @@ fn normal(rng: &mut ChaCha8Rng) -> f64 {
 }
 
 /// Drives `episodes` episodes (seeds `seed`, `seed + 1`, …; even ones urban, odd ones highway)
-/// with the expert plus exploration noise; `on_episode` sees each finished episode index.
+/// with the expert plus exploration noise, recording the BEV at `bev` pixels if given;
+/// `on_episode` sees each finished episode index.
 pub fn collect(
     vehicle: &VehicleChoice,
     episodes: usize,
     seed: u64,
     exploration: Exploration,
+    bev: Option<usize>,
     mut on_episode: impl FnMut(usize),
 ) -> std::result::Result<Dataset, EnvError> {
     let mut envs = Vec::new();
     for scenario in [Scenario::Urban, Scenario::Highway] {
         let mut config = EnvConfig::new(scenario);
-        config.render = false;
+        config.render = bev.is_some();
+        config.bev_size = bev.unwrap_or(64);
         envs.push(DrivingEnv::new(config)?);
     }
     let options = ResetOptions {
@@ -87,10 +95,14 @@ pub fn collect(
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe90d_11a5);
     let keep = libm::exp(-crate::sim::chassis::STEP_DT / exploration.correlation_time);
     let drive = libm::sqrt(1.0 - keep * keep);
-    let mut data = Dataset::default();
+    let mut data = Dataset {
+        frame_size: bev.unwrap_or(0),
+        ..Dataset::default()
+    };
     for episode in 0..episodes {
         let env = &mut envs[episode % 2];
-        let (_obs, info) = env.reset(seed + episode as u64, &options)?;
+        let (obs, info) = env.reset(seed + episode as u64, &options)?;
+        let mut frame = obs.bev;
         let mut expert = Expert::new();
         let start = data.states.len();
         let mut state = info.ego.to_array().map(|x| x as f32);
@@ -106,12 +118,17 @@ pub fn collect(
             let step = env.step(action)?;
             data.states.push(state);
             data.actions.push(action.map(|x| x as f32));
+            data.rewards.push(step.reward as f32);
             data.valid.push(1);
+            data.frames.append(&mut frame);
+            frame = step.obs.bev;
             state = step.info.ego.to_array().map(|x| x as f32);
             if let Some(end) = step.info.end {
                 data.states.push(state);
                 data.actions.push([0.0; ACTION_DIM]);
+                data.rewards.push(0.0);
                 data.valid.push(u8::from(end != EndEvent::Collision));
+                data.frames.append(&mut frame);
                 data.episodes.push(EpisodeInfo {
                     start,
                     len: data.states.len() - start,
@@ -155,8 +172,9 @@ impl Dataset {
         &self.episodes[self.episode_of[i] as usize]
     }
 
-    /// As safetensors bytes: tensors `state` (N, 6), `action` (N, 2), `valid` (N), `episode`
-    /// (E, 2) = (start, len), `theta` (E, 7); vehicles and scenarios as metadata.
+    /// As safetensors bytes: tensors `state` (N, 6), `action` (N, 2), `reward` (N), `valid` (N),
+    /// `episode` (E, 2) = (start, len), `theta` (E, 7), and `bev` (N, S, S, 3) u8 when frames
+    /// were recorded; vehicles and scenarios as metadata.
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
         let cpu = Device::Cpu;
         let n = self.states.len();
@@ -164,6 +182,7 @@ impl Dataset {
         let state = Tensor::from_vec(self.states.concat(), (n, STATE_DIM), &cpu)?;
         let action = Tensor::from_vec(self.actions.concat(), (n, ACTION_DIM), &cpu)?;
         let valid = Tensor::from_vec(self.valid.clone(), n, &cpu)?;
+        let reward = Tensor::from_vec(self.rewards.clone(), n, &cpu)?;
         let spans: Vec<i64> = self
             .episodes
             .iter()
@@ -179,14 +198,23 @@ impl Dataset {
             ("vehicles".to_string(), join(&|ep| ep.vehicle.as_str())),
             ("scenarios".to_string(), join(&|ep| ep.scenario.as_str())),
         ]);
-        let tensors = [
-            ("state", &state),
-            ("action", &action),
-            ("valid", &valid),
-            ("episode", &episode),
-            ("theta", &theta),
+        let mut tensors = vec![
+            ("state", state),
+            ("action", action),
+            ("reward", reward),
+            ("valid", valid),
+            ("episode", episode),
+            ("theta", theta),
         ];
-        safetensors::serialize(tensors, Some(metadata)).map_err(|e| data_error(e.to_string()))
+        if self.frame_size > 0 {
+            let s = self.frame_size;
+            tensors.push((
+                "bev",
+                Tensor::from_vec(self.frames.clone(), (n, s, s, 3), &cpu)?,
+            ));
+        }
+        safetensors::serialize(tensors.iter().map(|(k, t)| (*k, t)), Some(metadata))
+            .map_err(|e| data_error(e.to_string()))
     }
 
     /// Reads [`Dataset::to_safetensors`] bytes; any inconsistency is an error naming it.
@@ -203,13 +231,29 @@ impl Dataset {
         let state = get("state")?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
         let action = get("action")?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
         let valid = get("valid")?.to_vec1::<u8>()?;
+        let rewards = get("reward")?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+        let (frame_size, frames) = match tensors.get("bev") {
+            Some(bev) => {
+                let (rows, h, w, c) = bev.dims4()?;
+                if rows != state.len() || h != w || c != 3 {
+                    return Err(data_error(format!(
+                        "`bev` has shape {:?}, expected ({}, S, S, 3)",
+                        bev.dims(),
+                        state.len()
+                    )));
+                }
+                (h, bev.flatten_all()?.to_vec1::<u8>()?)
+            }
+            None => (0, Vec::new()),
+        };
         let spans = get("episode")?.to_vec2::<i64>()?;
         let theta = get("theta")?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
         let n = state.len();
-        if action.len() != n || valid.len() != n {
+        if action.len() != n || valid.len() != n || rewards.len() != n {
             return Err(data_error(format!(
-                "`state` has {n} rows but `action` {} and `valid` {}",
+                "`state` has {n} rows but `action` {}, `reward` {} and `valid` {}",
                 action.len(),
+                rewards.len(),
                 valid.len()
             )));
         }
@@ -258,7 +302,10 @@ impl Dataset {
                 .iter()
                 .map(|r| std::array::from_fn(|k| r[k]))
                 .collect(),
+            rewards,
             valid,
+            frame_size,
+            frames,
             episodes,
             episode_of: Vec::new(),
         };
