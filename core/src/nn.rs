@@ -342,3 +342,28 @@ pub fn adam(vars: impl IntoIterator<Item = Var>, learning_rate: f64) -> Result<c
         },
     )
 }
+
+/// Scales the gradients of `vars` so that their global L2 norm is at most `max_norm`; returns the
+/// norm before clipping.
+pub fn clip_grad_norm(
+    vars: &[Var],
+    grads: &mut candle_core::backprop::GradStore,
+    max_norm: f64,
+) -> Result<f64> {
+    let mut norm2 = 0.0f64;
+    for v in vars {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            norm2 += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+        }
+    }
+    let norm = norm2.sqrt();
+    if norm > max_norm {
+        let factor = max_norm / norm;
+        for v in vars {
+            if let Some(g) = grads.remove(v.as_tensor()) {
+                grads.insert(v.as_tensor(), g.affine(factor, 0.0)?);
+            }
+        }
+    }
+    Ok(norm)
+}

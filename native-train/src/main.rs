@@ -70,6 +70,11 @@ enum Command {
         #[command(subcommand)]
         what: BenchCommand,
     },
+    /// The world model.
+    Wm {
+        #[command(subcommand)]
+        what: WmCommand,
+    },
     /// The ego-dynamics encoder-decoder: collect data, train, evaluate.
     Egodyn {
         #[command(subcommand)]
@@ -133,6 +138,30 @@ enum EgodynCommand {
         /// Vehicle of the trace episode.
         #[arg(long, default_value = "Microlino")]
         trace_vehicle: String,
+    },
+}
+
+#[derive(Subcommand)]
+enum WmCommand {
+    /// Train on logged episodes with BEV frames (`egodyn collect --bev 64`).
+    TrainOffline {
+        #[arg(long)]
+        data: String,
+        /// dynadreamer | storm | no-modulation | vd-storm
+        #[arg(long, default_value = "dynadreamer")]
+        variant: String,
+        /// paper | cpu | smoke
+        #[arg(long, default_value = "cpu")]
+        preset: String,
+        #[arg(long, default_value_t = 1000)]
+        updates: usize,
+        /// A trained ego-dynamics run (frozen) that supplies ψ.
+        #[arg(long)]
+        egodyn: Option<String>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: String,
     },
 }
 
@@ -289,6 +318,34 @@ fn main() -> Result<()> {
             }
         }
         Command::Egodyn { what } => egodyn(what)?,
+        Command::Wm {
+            what:
+                WmCommand::TrainOffline {
+                    data,
+                    variant,
+                    preset,
+                    updates,
+                    egodyn,
+                    seed,
+                    out,
+                },
+        } => {
+            let variant = dynadreamer_core::wm::model::WmVariant::parse(&variant)
+                .map_err(anyhow::Error::msg)?;
+            let info = dynadreamer_train::wm_cmd::train_offline(
+                std::path::Path::new(&data),
+                variant,
+                &preset,
+                updates,
+                egodyn.as_deref().map(std::path::Path::new),
+                std::path::Path::new(&out),
+                seed,
+            )?;
+            println!(
+                "trained {variant:?} for {} updates in {:.1} s; weights in {out}",
+                info.updates, info.seconds
+            );
+        }
         Command::Map { scenario, png } => {
             let (w, h, rgb) = world_cmd::draw_map(&scenario)?;
             world_cmd::write_png(&png, w, h, &rgb)?;

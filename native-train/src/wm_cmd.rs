@@ -145,3 +145,220 @@ pub fn bench_wm(preset_name: &str, updates: usize) -> Result<WmBench> {
         updates_timed: updates,
     })
 }
+
+/// What a `wm train-offline` run leaves in `run.json`.
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
+pub struct WmRunInfo {
+    pub config: WmConfig,
+    pub preset: String,
+    pub data: String,
+    /// The ego-dynamics run that supplied ψ (frozen), if the variant reads ψ.
+    pub egodyn: Option<String>,
+    pub updates: usize,
+    pub seconds: f64,
+    pub seed: u64,
+}
+
+/// Global-norm clip of world-model gradients (STORM / DreamerV3 use 1000 on their losses).
+const WM_GRAD_CLIP: f64 = 1000.0;
+
+/// Logged episodes as world-model training sequences, with ψ from a frozen ego-dynamics module.
+pub struct SequenceSampler<'a> {
+    data: &'a dynadreamer_core::egodyn::data::Dataset,
+    starts: Vec<usize>,
+    egodyn: Option<&'a dynadreamer_core::egodyn::EgoDynamics>,
+}
+
+impl<'a> SequenceSampler<'a> {
+    pub fn new(
+        data: &'a dynadreamer_core::egodyn::data::Dataset,
+        config: &WmConfig,
+        egodyn: Option<&'a dynadreamer_core::egodyn::EgoDynamics>,
+    ) -> Result<Self> {
+        let size = config.tokenizer.image;
+        if data.frame_size != size {
+            anyhow::bail!(
+                "the data holds BEV frames of {} px, the preset needs {size}: collect with `egodyn collect --bev {size}`",
+                data.frame_size
+            );
+        }
+        let t = config.seq_len;
+        let starts: Vec<usize> = data
+            .episodes
+            .iter()
+            .filter(|e| e.len >= t)
+            .flat_map(|e| e.start..=e.start + e.len - t)
+            .collect();
+        if starts.is_empty() {
+            anyhow::bail!("no episode is {t} steps long");
+        }
+        if let Some(e) = egodyn {
+            if e.config.context != config.context {
+                anyhow::bail!(
+                    "the ego-dynamics module has |ψ| = {}, the world model expects {}",
+                    e.config.context,
+                    config.context
+                );
+            }
+        }
+        Ok(Self {
+            data,
+            starts,
+            egodyn,
+        })
+    }
+
+    /// The batch of sequences starting at `starts` (global step indices).
+    pub fn batch(&self, starts: &[usize], config: &WmConfig, device: &Device) -> Result<WmBatch> {
+        let (b, t, s) = (starts.len(), config.seq_len, config.tokenizer.image);
+        let d = self.data;
+        let frame = s * s * 3;
+        let mut pixels = Vec::with_capacity(b * t * frame);
+        let (mut actions, mut rewards, mut continues) = (Vec::new(), Vec::new(), Vec::new());
+        for &start in starts {
+            let ep = d.episode(start);
+            let last = ep.start + ep.len - 1;
+            // An episode shorter than the step limit ended by a termination at its last state.
+            let terminated = ep.len
+                <= dynadreamer_core::sim::env::EnvConfig::new(
+                    dynadreamer_core::sim::env::Scenario::Urban,
+                )
+                .max_steps as usize;
+            for i in start..start + t {
+                pixels.extend(
+                    d.frames[i * frame..(i + 1) * frame]
+                        .iter()
+                        .map(|&p| p as f32 / 255.0),
+                );
+                actions.extend_from_slice(&d.actions[i]);
+                rewards.push(d.rewards[i]);
+                continues.push(if terminated && i + 1 == last {
+                    0.0f32
+                } else {
+                    1.0
+                });
+            }
+        }
+        let images = Tensor::from_vec(pixels, (b, t, s, s, 3), device)?
+            .permute((0, 1, 4, 2, 3))?
+            .contiguous()?;
+        let psi = match self.egodyn {
+            Some(e) if config.variant != dynadreamer_core::wm::model::WmVariant::Storm => {
+                let k = e.config.window;
+                let (mut ws, mut wa) = (Vec::new(), Vec::new());
+                for &start in starts {
+                    for i in start..start + t {
+                        d.window_into(i, k, &mut ws, &mut wa);
+                    }
+                }
+                let states = Tensor::from_vec(ws, (b * t, k, 6), device)?;
+                let acts = Tensor::from_vec(wa, (b * t, k, 2), device)?;
+                Some(
+                    e.encode(&states, &acts)?
+                        .psi
+                        .detach()
+                        .reshape((b, t, config.context))?,
+                )
+            }
+            _ => None,
+        };
+        Ok(WmBatch {
+            images,
+            actions: Tensor::from_vec(actions, (b, t, 2), device)?,
+            rewards,
+            continues: Tensor::from_vec(continues, (b, t), device)?,
+            psi,
+        })
+    }
+
+    pub fn random_starts(&self, count: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
+        use rand::Rng;
+        (0..count)
+            .map(|_| self.starts[rng.random_range(0..self.starts.len())])
+            .collect()
+    }
+}
+
+/// `wm train-offline`: trains a world model on logged episodes; metrics.jsonl, weights and
+/// run.json in `out`.
+pub fn train_offline(
+    data_path: &std::path::Path,
+    variant: dynadreamer_core::wm::model::WmVariant,
+    preset_name: &str,
+    updates: usize,
+    egodyn_dir: Option<&std::path::Path>,
+    out: &std::path::Path,
+    seed: u64,
+) -> Result<WmRunInfo> {
+    use dynadreamer_core::wm::model::WmVariant;
+    use std::io::Write;
+    let config = WmConfig {
+        variant,
+        ..preset(preset_name)?
+    };
+    let data = crate::egodyn_cmd::load_data(data_path)?;
+    let needs_psi = matches!(variant, WmVariant::Dynadreamer | WmVariant::NoModulation);
+    let egodyn = match (needs_psi, egodyn_dir) {
+        (true, Some(dir)) => Some(crate::egodyn_cmd::load_run(dir)?.0),
+        (true, None) => anyhow::bail!(
+            "variant {variant:?} reads ψ: give --egodyn DIR (a trained ego-dynamics run)"
+        ),
+        (false, _) => None,
+    };
+    let device = Device::Cpu;
+    let sampler = SequenceSampler::new(&data, &config, egodyn.as_ref())?;
+    let params = Params::seeded(seed, &device);
+    let wm = WorldModel::new(&params, config.clone())?;
+    let vars: Vec<_> = params.vars().into_values().collect();
+    let mut opt = dynadreamer_core::nn::adam(vars.clone(), config.learning_rate)?;
+    std::fs::create_dir_all(out)?;
+    let mut log = std::fs::File::create(out.join("metrics.jsonl"))?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x3a7);
+    let mut bar =
+        crate::egodyn_cmd::Progress::new(&format!("wm train-offline {variant:?}"), updates);
+    let save = |path: &std::path::Path| -> Result<()> {
+        let tensors: Vec<(String, Tensor)> = params
+            .vars()
+            .into_iter()
+            .map(|(k, v)| (k, v.as_tensor().clone()))
+            .collect();
+        let views: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, t)| (k.as_str(), t)).collect();
+        let bytes = safetensors::serialize(views, None)?;
+        crate::egodyn_cmd::write_atomic(path, &bytes)
+    };
+    for u in 0..updates {
+        let starts = sampler.random_starts(config.batch, &mut rng);
+        let batch = sampler.batch(&starts, &config, &device)?;
+        let l = wm.losses(&batch, &mut rng)?;
+        let mut grads = l.total.backward()?;
+        let norm = dynadreamer_core::nn::clip_grad_norm(&vars, &mut grads, WM_GRAD_CLIP)?;
+        opt.step(&grads)?;
+        let scalar = |t: &Tensor| t.to_scalar::<f32>();
+        let line = serde_json::json!({
+            "update": u, "total": scalar(&l.total)?, "reconstruction": scalar(&l.reconstruction)?,
+            "reward": scalar(&l.reward)?, "continuation": scalar(&l.continuation)?,
+            "dynamics": scalar(&l.dynamics)?, "representation": scalar(&l.representation)?,
+            "kl": scalar(&l.kl)?, "grad_norm": norm, "seconds": bar.elapsed(),
+        });
+        writeln!(log, "{line}")?;
+        if (u + 1) % 100 == 0 {
+            save(&out.join("weights.safetensors"))?;
+        }
+        bar.tick(
+            u + 1,
+            &format!("loss {:.1} kl {:.2}", scalar(&l.total)?, scalar(&l.kl)?),
+        );
+    }
+    save(&out.join("weights.safetensors"))?;
+    let info = WmRunInfo {
+        config,
+        preset: preset_name.into(),
+        data: data_path.display().to_string(),
+        egodyn: egodyn_dir.map(|d| d.display().to_string()),
+        updates,
+        seconds: bar.elapsed(),
+        seed,
+    };
+    std::fs::write(out.join("run.json"), serde_json::to_string_pretty(&info)?)?;
+    Ok(info)
+}

@@ -29,3 +29,56 @@ fn analytic_flops_grow_with_the_preset() {
     let paper = wm_cmd::forward_flops(&wm_cmd::preset("paper").unwrap());
     assert!(smoke < cpu && cpu < paper, "{smoke} {cpu} {paper}");
 }
+
+#[test]
+fn train_offline_runs_on_logged_bev_episodes_with_psi_from_an_egodyn_run() {
+    use dynadreamer_core::egodyn::Variant;
+    use dynadreamer_core::wm::model::WmVariant;
+    use dynadreamer_train::egodyn_cmd;
+    let dir = std::env::temp_dir().join(format!("dynadreamer-wm-offline-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let data = dir.join("d.safetensors");
+    egodyn_cmd::collect_cmd(4, &data, 9, Some(64)).unwrap();
+    let ego = dir.join("ego");
+    egodyn_cmd::train_cmd(&data, Variant::Full, "smoke", Some(2), 0, &ego).unwrap();
+    // A variant that reads ψ without an ego-dynamics run is an error naming the flag.
+    let err = wm_cmd::train_offline(
+        &data,
+        WmVariant::Dynadreamer,
+        "smoke",
+        2,
+        None,
+        &dir.join("x"),
+        0,
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("--egodyn"), "{err}");
+    for variant in [WmVariant::Dynadreamer, WmVariant::Storm] {
+        let out = dir.join(format!("{variant:?}"));
+        let info = wm_cmd::train_offline(&data, variant, "smoke", 3, Some(&ego), &out, 0).unwrap();
+        assert_eq!(info.updates, 3);
+        assert!(out.join("weights.safetensors").exists());
+        let lines = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+        assert_eq!(lines.lines().count(), 3);
+        let first: serde_json::Value = serde_json::from_str(lines.lines().next().unwrap()).unwrap();
+        for key in [
+            "total",
+            "reconstruction",
+            "reward",
+            "continuation",
+            "dynamics",
+            "representation",
+            "kl",
+        ] {
+            assert!(first[key].as_f64().is_some_and(f64::is_finite), "{key}");
+        }
+    }
+    // Data without frames is refused with the command that makes them.
+    let bare = dir.join("bare.safetensors");
+    egodyn_cmd::collect_cmd(2, &bare, 1, None).unwrap();
+    let err = wm_cmd::train_offline(&bare, WmVariant::Storm, "smoke", 1, None, &dir.join("y"), 0)
+        .unwrap_err();
+    assert!(err.to_string().contains("--bev 64"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

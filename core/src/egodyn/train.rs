@@ -62,21 +62,7 @@ impl Trainer {
         let batch = data.batch(&idx, c.window, c.k_pred, self.model.device())?;
         let (losses, _) = self.model.losses(&batch)?;
         let mut grads = losses.total.backward()?;
-        let mut norm2 = 0.0f64;
-        for v in &self.vars {
-            if let Some(g) = grads.get(v.as_tensor()) {
-                norm2 += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-            }
-        }
-        let norm = norm2.sqrt();
-        if norm > c.grad_clip {
-            let factor = c.grad_clip / norm;
-            for v in &self.vars {
-                if let Some(g) = grads.remove(v.as_tensor()) {
-                    grads.insert(v.as_tensor(), g.affine(factor, 0.0)?);
-                }
-            }
-        }
+        let norm = crate::nn::clip_grad_norm(&self.vars, &mut grads, c.grad_clip)?;
         self.optimiser.step(&grads)?;
         self.updates += 1;
         Ok(UpdateLosses {
