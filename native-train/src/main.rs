@@ -163,6 +163,17 @@ enum WmCommand {
         #[arg(long)]
         out: String,
     },
+    /// KL, reconstruction PSNR/MAE, reward error and open-loop imagination PSNR on the held-out
+    /// training-pool and zero-shot files next to the run's data.
+    EvalOffline {
+        #[arg(long)]
+        weights: String,
+        /// Sequences (8 context + 16 imagined steps) per evaluation file.
+        #[arg(long, default_value_t = 64)]
+        sequences: usize,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Subcommand)]
@@ -345,6 +356,27 @@ fn main() -> Result<()> {
                 "trained {variant:?} for {} updates in {:.1} s; weights in {out}",
                 info.updates, info.seconds
             );
+        }
+        Command::Wm {
+            what:
+                WmCommand::EvalOffline {
+                    weights,
+                    sequences,
+                    json,
+                },
+        } => {
+            let r =
+                dynadreamer_train::wm_cmd::eval_offline(std::path::Path::new(&weights), sequences)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                for (name, m) in [("in-dist", &r.in_dist), ("zero-shot", &r.zero_shot)] {
+                    println!(
+                        "{} {name}: KL {:.3} (prior‖post {:.3}), PSNR {:.2} dB, MAE {:.4}, reward MAE {:.3}, imagination PSNR {:?}",
+                        r.variant, m.kl, m.kl_prior_posterior, m.psnr, m.mae, m.reward_mae, m.imagination_psnr
+                    );
+                }
+            }
         }
         Command::Map { scenario, png } => {
             let (w, h, rgb) = world_cmd::draw_map(&scenario)?;

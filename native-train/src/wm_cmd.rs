@@ -362,3 +362,178 @@ pub fn train_offline(
     std::fs::write(out.join("run.json"), serde_json::to_string_pretty(&info)?)?;
     Ok(info)
 }
+
+/// Metrics of one held-out set.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct WmSplitMetrics {
+    pub sequences: usize,
+    /// Mean KL(posterior ‖ prior) per step (what L_dyn penalises) and KL(prior ‖ posterior).
+    pub kl: f64,
+    pub kl_prior_posterior: f64,
+    /// Reconstruction of the posterior sample: PSNR (dB, pixels in [0, 1]) and MAE.
+    pub psnr: f64,
+    pub mae: f64,
+    pub reward_mae: f64,
+    /// Open-loop imagination from 8 context frames with the logged actions: PSNR at horizons.
+    pub imagination_psnr: std::collections::BTreeMap<String, f64>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct WmEvalReport {
+    pub variant: String,
+    pub updates: usize,
+    pub in_dist: WmSplitMetrics,
+    pub zero_shot: WmSplitMetrics,
+}
+
+fn psnr(a: &Tensor, b: &Tensor) -> Result<f64> {
+    let mse = (a.clamp(0f32, 1f32)? - b)?
+        .sqr()?
+        .mean_all()?
+        .to_scalar::<f32>()? as f64;
+    Ok(10.0 * (1.0 / mse.max(1e-10)).log10())
+}
+
+const K_CTX: usize = 8;
+const HORIZONS: [usize; 4] = [1, 5, 10, 16];
+
+fn split_metrics(
+    wm: &WorldModel,
+    data: &dynadreamer_core::egodyn::data::Dataset,
+    egodyn: Option<&dynadreamer_core::egodyn::EgoDynamics>,
+    sequences: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<WmSplitMetrics> {
+    use dynadreamer_core::wm::dist::{categorical_kl, straight_through_sample, unimix_probs};
+    let device = Device::Cpu;
+    let horizon = *HORIZONS.last().unwrap_or(&16);
+    let config = WmConfig {
+        seq_len: K_CTX + horizon,
+        batch: 1,
+        ..wm.config.clone()
+    };
+    let sampler = SequenceSampler::new(data, &config, egodyn)?;
+    let tk = &config.tokenizer;
+    let mut m = WmSplitMetrics {
+        sequences,
+        ..Default::default()
+    };
+    let mut imagined = vec![0.0f64; HORIZONS.len()];
+    for _ in 0..sequences {
+        let starts = sampler.random_starts(1, rng);
+        let batch = sampler.batch(&starts, &config, &device)?;
+        let t = config.seq_len;
+        let frames = batch.images.reshape((t, 3, tk.image, tk.image))?;
+        // Teacher-forced: posterior, reconstruction, prior of the next step, reward.
+        let posterior = unimix_probs(&wm.tokenizer.encode(&frames)?, config.unimix)?;
+        let z = straight_through_sample(&posterior, rng)?.reshape((1, t, tk.latent()))?;
+        let decoded = wm.tokenizer.decode(&z.reshape((t, tk.latent()))?)?;
+        m.psnr += psnr(&decoded, &frames)? / sequences as f64;
+        m.mae += (decoded.clamp(0f32, 1f32)? - &frames)?
+            .abs()?
+            .mean_all()?
+            .to_scalar::<f32>()? as f64
+            / sequences as f64;
+        let tokens = wm.embed(&z, &batch.actions, batch.psi.as_ref())?;
+        let h = wm.sequence(&tokens, batch.psi.as_ref(), &mut Default::default())?;
+        let prior = wm.prior(&h.narrow(1, 0, t - 1)?)?.squeeze(0)?;
+        let post_next = posterior.narrow(0, 1, t - 1)?;
+        m.kl += categorical_kl(&post_next, &prior)?
+            .mean_all()?
+            .to_scalar::<f32>()? as f64
+            / sequences as f64;
+        m.kl_prior_posterior += categorical_kl(&prior, &post_next)?
+            .mean_all()?
+            .to_scalar::<f32>()? as f64
+            / sequences as f64;
+        let (reward, _) = wm.reward_and_continue(&h)?;
+        let reward = reward.flatten_all()?.to_vec1::<f32>()?;
+        m.reward_mae += reward
+            .iter()
+            .zip(&batch.rewards)
+            .map(|(p, r)| (p - r).abs() as f64)
+            .sum::<f64>()
+            / (t * sequences) as f64;
+        // Open loop: 8 context frames, then the prior with the logged actions.
+        let ctx_frames = batch.images.narrow(1, 0, K_CTX)?;
+        let ctx_actions = batch.actions.narrow(1, 0, K_CTX)?;
+        let ctx_psi = batch
+            .psi
+            .as_ref()
+            .map(|p| p.narrow(1, 0, K_CTX))
+            .transpose()?;
+        let logged = batch.actions.clone();
+        // ψ during imagination follows Eq. online-ctx: the ego-dynamics module rolls the
+        // imagined ego state forward under the logged actions from the last context window.
+        let mut ego_ctx = match (egodyn, batch.psi.is_some()) {
+            (Some(e), true) => {
+                let k = e.config.window;
+                let (mut ws, mut wa) = (Vec::new(), Vec::new());
+                data.window_into(starts[0] + K_CTX - 1, k, &mut ws, &mut wa);
+                Some(e.imagination_start(
+                    &Tensor::from_vec(ws, (1, k, 6), &device)?,
+                    &Tensor::from_vec(wa, (1, k, 2), &device)?,
+                )?)
+            }
+            _ => None,
+        };
+        let mut step = 0usize;
+        let out = wm.imagine(
+            WarmUp {
+                frames: &ctx_frames,
+                actions: &ctx_actions,
+                psi: ctx_psi.as_ref(),
+            },
+            horizon,
+            rng,
+            |_h, _z| {
+                let a = logged.narrow(1, (K_CTX + step).min(t - 1), 1)?.squeeze(1)?;
+                step += 1;
+                Ok(a)
+            },
+            |p, a, alive| match (&mut ego_ctx, egodyn) {
+                (Some(ctx), Some(e)) => {
+                    *ctx = e.imagine_step(ctx, a, Some(alive))?;
+                    Ok(ctx.psi.clone())
+                }
+                _ => Ok(p.clone()),
+            },
+        )?;
+        for (j, &hz) in HORIZONS.iter().enumerate() {
+            let z = &out.latents[hz - 1];
+            let frame = wm.tokenizer.decode(z)?;
+            let truth = frames.narrow(0, K_CTX + hz - 1, 1)?;
+            imagined[j] += psnr(&frame, &truth)? / sequences as f64;
+        }
+    }
+    m.imagination_psnr = HORIZONS
+        .iter()
+        .zip(imagined)
+        .map(|(h, v)| (format!("h{h}"), v))
+        .collect();
+    Ok(m)
+}
+
+/// `wm eval-offline`: the metrics on the held-out training-pool and zero-shot files.
+pub fn eval_offline(weights: &std::path::Path, sequences: usize) -> Result<WmEvalReport> {
+    let info: WmRunInfo =
+        serde_json::from_str(&std::fs::read_to_string(weights.join("run.json"))?)?;
+    let bytes = std::fs::read(weights.join("weights.safetensors"))?;
+    let device = Device::Cpu;
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &device)?;
+    let wm = WorldModel::new(&Params::loaded(tensors, &device), info.config.clone())?;
+    let egodyn = match &info.egodyn {
+        Some(dir) => Some(crate::egodyn_cmd::load_run(std::path::Path::new(dir))?.0),
+        None => None,
+    };
+    let (eval, zero) = crate::egodyn_cmd::eval_paths(std::path::Path::new(&info.data));
+    let mut rng = ChaCha8Rng::seed_from_u64(12345);
+    let in_dist = crate::egodyn_cmd::load_data(&eval)?;
+    let zero_shot = crate::egodyn_cmd::load_data(&zero)?;
+    Ok(WmEvalReport {
+        variant: format!("{:?}", info.config.variant).to_lowercase(),
+        updates: info.updates,
+        in_dist: split_metrics(&wm, &in_dist, egodyn.as_ref(), sequences, &mut rng)?,
+        zero_shot: split_metrics(&wm, &zero_shot, egodyn.as_ref(), sequences, &mut rng)?,
+    })
+}
