@@ -107,13 +107,7 @@ pub fn bench_wm(preset_name: &str, updates: usize) -> Result<WmBench> {
     }
     let ms_update = t0.elapsed().as_secs_f64() * 1e3 / updates as f64;
     let k_ctx = 8.min(t);
-    let frames = batch.images.narrow(1, 0, k_ctx)?;
-    let actions = batch.actions.narrow(1, 0, k_ctx)?;
-    let psi = batch
-        .psi
-        .as_ref()
-        .map(|p| p.narrow(1, 0, k_ctx))
-        .transpose()?;
+    let (frames, actions, psi) = batch.prefix(k_ctx)?;
     let t1 = Instant::now();
     let reps = 3;
     for _ in 0..reps {
@@ -455,13 +449,7 @@ fn split_metrics(
             .sum::<f64>()
             / (t * sequences) as f64;
         // Open loop: 8 context frames, then the prior with the logged actions.
-        let ctx_frames = batch.images.narrow(1, 0, K_CTX)?;
-        let ctx_actions = batch.actions.narrow(1, 0, K_CTX)?;
-        let ctx_psi = batch
-            .psi
-            .as_ref()
-            .map(|p| p.narrow(1, 0, K_CTX))
-            .transpose()?;
+        let (ctx_frames, ctx_actions, ctx_psi) = batch.prefix(K_CTX)?;
         let logged = batch.actions.clone();
         // ψ during imagination follows Eq. online-ctx: the ego-dynamics module rolls the
         // imagined ego state forward under the logged actions from the last context window.

@@ -160,6 +160,17 @@ pub struct WmBatch {
     pub psi: Option<Tensor>,
 }
 
+impl WmBatch {
+    /// The first `k` steps of frames, actions and ψ: an imagination's warm-up context.
+    pub fn prefix(&self, k: usize) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+        Ok((
+            self.images.narrow(1, 0, k)?,
+            self.actions.narrow(1, 0, k)?,
+            self.psi.as_ref().map(|p| p.narrow(1, 0, k)).transpose()?,
+        ))
+    }
+}
+
 /// Named world-model losses.
 pub struct WmLosses {
     pub total: Tensor,
