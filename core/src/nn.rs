@@ -92,9 +92,7 @@ impl Params {
         }
         let tensor = match &store.source {
             Some(source) => {
-                let t = source.get(&full).ok_or_else(|| {
-                    candle_core::Error::Msg(format!("weights: missing tensor `{full}`"))
-                })?;
+                let t = weight_named(source, &full)?;
                 if t.dims() != shape {
                     return Err(candle_core::Error::Msg(format!(
                         "weights: tensor `{full}` has shape {:?}, the model needs {shape:?}",
@@ -135,6 +133,13 @@ impl Params {
     pub fn vars(&self) -> BTreeMap<String, Var> {
         self.store.borrow().vars.clone()
     }
+}
+
+/// The tensor `name` of a loaded weight file, or an error naming it.
+pub fn weight_named<'a>(tensors: &'a HashMap<String, Tensor>, name: &str) -> Result<&'a Tensor> {
+    tensors
+        .get(name)
+        .ok_or_else(|| candle_core::Error::Msg(format!("weights: missing tensor `{name}`")))
 }
 
 /// y = x Wᵀ + b for x of shape (..., in).

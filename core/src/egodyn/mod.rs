@@ -241,9 +241,7 @@ impl Normaliser {
 
     fn from_tensors(tensors: &HashMap<String, Tensor>) -> Result<Self> {
         let read = |name: &str, n: usize| -> Result<Vec<f32>> {
-            let t = tensors.get(name).ok_or_else(|| {
-                candle_core::Error::Msg(format!("weights: missing tensor `{name}`"))
-            })?;
+            let t = crate::nn::weight_named(tensors, name)?;
             if t.elem_count() != n {
                 return Err(candle_core::Error::Msg(format!(
                     "weights: tensor `{name}` has {} values, expected {n}",
