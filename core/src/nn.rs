@@ -129,6 +129,20 @@ impl Params {
         Ok(out)
     }
 
+    /// Every parameter as safetensors bytes, together with `extra` tensors (normalisation and
+    /// the like) that are not trained.
+    pub fn to_safetensors(&self, extra: Vec<(String, Tensor)>) -> Result<Vec<u8>> {
+        let mut tensors: Vec<(String, Tensor)> = self
+            .vars()
+            .into_iter()
+            .map(|(k, v)| (k, v.as_tensor().clone()))
+            .collect();
+        tensors.extend(extra);
+        let views: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, t)| (k.as_str(), t)).collect();
+        safetensors::serialize(views, None)
+            .map_err(|e| candle_core::Error::Msg(format!("weights: {e}")))
+    }
+
     /// Every parameter created so far, by name.
     pub fn vars(&self) -> BTreeMap<String, Var> {
         self.store.borrow().vars.clone()

@@ -311,14 +311,7 @@ pub fn train_offline(
     let mut bar =
         crate::egodyn_cmd::Progress::new(&format!("wm train-offline {variant:?}"), updates);
     let save = |path: &std::path::Path| -> Result<()> {
-        let tensors: Vec<(String, Tensor)> = params
-            .vars()
-            .into_iter()
-            .map(|(k, v)| (k, v.as_tensor().clone()))
-            .collect();
-        let views: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, t)| (k.as_str(), t)).collect();
-        let bytes = safetensors::serialize(views, None)?;
-        crate::egodyn_cmd::write_atomic(path, &bytes)
+        crate::egodyn_cmd::write_atomic(path, &params.to_safetensors(Vec::new())?)
     };
     for u in 0..updates {
         let starts = sampler.random_starts(config.batch, &mut rng);

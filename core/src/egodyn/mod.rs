@@ -331,15 +331,8 @@ impl EgoDynamics {
 
     /// Weights and normalisation as safetensors bytes.
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
-        let mut tensors: Vec<(String, Tensor)> = self
-            .vars()
-            .into_iter()
-            .map(|(k, v)| (k, v.as_tensor().clone()))
-            .collect();
-        tensors.extend(self.norm.to_tensors(&self.device)?);
-        let views: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, t)| (k.as_str(), t)).collect();
-        safetensors::serialize(views, None)
-            .map_err(|e| candle_core::Error::Msg(format!("weights: {e}")))
+        self.params
+            .to_safetensors(self.norm.to_tensors(&self.device)?)
     }
 
     /// Algorithm `alg:vd-encdec` lines 1-5: two weight-shared encoding stages over windows of
