@@ -212,12 +212,6 @@ impl<'a> SequenceSampler<'a> {
         for &start in starts {
             let ep = d.episode(start);
             let last = ep.start + ep.len - 1;
-            // An episode shorter than the step limit ended by a termination at its last state.
-            let terminated = ep.len
-                <= dynadreamer_core::sim::env::EnvConfig::new(
-                    dynadreamer_core::sim::env::Scenario::Urban,
-                )
-                .max_steps as usize;
             for i in start..start + t {
                 pixels.extend(
                     d.frames[i * frame..(i + 1) * frame]
@@ -226,7 +220,7 @@ impl<'a> SequenceSampler<'a> {
                 );
                 actions.extend_from_slice(&d.actions[i]);
                 rewards.push(d.rewards[i]);
-                continues.push(if terminated && i + 1 == last {
+                continues.push(if ep.terminated && i + 1 == last {
                     0.0f32
                 } else {
                     1.0

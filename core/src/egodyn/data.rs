@@ -25,6 +25,8 @@ pub struct EpisodeInfo {
     pub theta: [f32; THETA_DIM],
     pub vehicle: String,
     pub scenario: String,
+    /// The episode ended by a termination (collision, out of lane, arrival), not the step limit.
+    pub terminated: bool,
 }
 
 /// Logged driving: `states[i]` = x_i, `actions[i]` = the action executed at step i (zeros at an
@@ -133,6 +135,7 @@ pub fn collect(
                     start,
                     len: data.states.len() - start,
                     theta: super::theta_f32(&info.theta),
+                    terminated: end.terminated(),
                     vehicle: info.vehicle.clone(),
                     scenario: env.config.scenario.name().to_string(),
                 });
@@ -173,8 +176,8 @@ impl Dataset {
     }
 
     /// As safetensors bytes: tensors `state` (N, 6), `action` (N, 2), `reward` (N), `valid` (N),
-    /// `episode` (E, 2) = (start, len), `theta` (E, 7), and `bev` (N, S, S, 3) u8 when frames
-    /// were recorded; vehicles and scenarios as metadata.
+    /// `episode` (E, 2) = (start, len), `theta` (E, 7), `terminated` (E), and `bev` (N, S, S, 3)
+    /// u8 when frames were recorded; vehicles and scenarios as metadata.
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
         let cpu = Device::Cpu;
         let n = self.states.len();
@@ -190,6 +193,12 @@ impl Dataset {
             .collect();
         let episode = Tensor::from_vec(spans, (e, 2), &cpu)?;
         let theta: Vec<f32> = self.episodes.iter().flat_map(|ep| ep.theta).collect();
+        let terminated: Vec<u8> = self
+            .episodes
+            .iter()
+            .map(|ep| u8::from(ep.terminated))
+            .collect();
+        let terminated = Tensor::from_vec(terminated, e, &cpu)?;
         let theta = Tensor::from_vec(theta, (e, THETA_DIM), &cpu)?;
         let join = |f: &dyn Fn(&EpisodeInfo) -> &str| {
             self.episodes.iter().map(f).collect::<Vec<_>>().join(",")
@@ -205,6 +214,7 @@ impl Dataset {
             ("valid", valid),
             ("episode", episode),
             ("theta", theta),
+            ("terminated", terminated),
         ];
         if self.frame_size > 0 {
             let s = self.frame_size;
@@ -248,6 +258,7 @@ impl Dataset {
         };
         let spans = get("episode")?.to_vec2::<i64>()?;
         let theta = get("theta")?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let terminated = get("terminated")?.to_vec1::<u8>()?;
         let n = state.len();
         if action.len() != n || valid.len() != n || rewards.len() != n {
             return Err(data_error(format!(
@@ -263,11 +274,15 @@ impl Dataset {
                 .unwrap_or_default()
         };
         let (vehicles, scenarios) = (names("vehicles"), names("scenarios"));
-        if theta.len() != spans.len() || vehicles.len() != spans.len() {
+        if theta.len() != spans.len()
+            || vehicles.len() != spans.len()
+            || terminated.len() != spans.len()
+        {
             return Err(data_error(format!(
-                "{} episodes but {} θ rows and {} vehicle names",
+                "{} episodes but {} θ rows, {} termination flags and {} vehicle names",
                 spans.len(),
                 theta.len(),
+                terminated.len(),
                 vehicles.len()
             )));
         }
@@ -286,6 +301,7 @@ impl Dataset {
                 start,
                 len,
                 theta: std::array::from_fn(|k| theta[e][k]),
+                terminated: terminated[e] == 1,
                 vehicle: vehicles[e].clone(),
                 scenario: scenarios.get(e).cloned().unwrap_or_default(),
             });
