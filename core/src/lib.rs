@@ -8,9 +8,11 @@
 //! - [`wm`]: the Transformer world model (in progress).
 //! - [`util`]: seeded sampling and trajectory hashing shared by every module.
 
+pub mod conv;
 pub mod egodyn;
 pub mod metrics;
 pub mod nn;
+pub mod optim;
 pub mod sim;
 pub mod util;
 pub mod wm;

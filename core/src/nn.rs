@@ -8,6 +8,8 @@ use std::collections::{BTreeMap, HashMap};
 use std::rc::Rc;
 
 use candle_core::{DType, Device, Result, Tensor, Var};
+
+use crate::conv;
 use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -250,7 +252,7 @@ impl Mlp {
             if i + 1 < self.layers.len() {
                 h = match self.activation {
                     Activation::Tanh => h.tanh()?,
-                    Activation::Silu => h.silu()?,
+                    Activation::Silu => silu(&h)?,
                 };
             }
         }
@@ -265,6 +267,77 @@ pub fn layer_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
     let centred = x.broadcast_sub(&mean)?;
     let var = centred.sqr()?.mean_keepdim(candle_core::D::Minus1)?;
     centred.broadcast_div(&(var + eps)?.sqrt()?)
+}
+
+/// Which kernels run the convolutions and activations of the world model. Both give the same
+/// numbers (tests hold them within 1e-4); `Candle` keeps candle 0.11's built-in ops as the
+/// reference and for speed comparisons.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Kernels {
+    /// Gemm convolutions (`core::conv`) and the fused SiLU.
+    #[default]
+    Fast,
+    /// candle's `conv2d` / `conv_transpose2d` and `silu`.
+    Candle,
+}
+
+/// SiLU through the chosen kernels.
+pub fn silu_with(x: &Tensor, kernels: Kernels) -> Result<Tensor> {
+    match kernels {
+        Kernels::Fast => silu(x),
+        Kernels::Candle => x.silu(),
+    }
+}
+
+/// SiLU x·σ(x) as one fused op: one pass forward and one pass backward, where candle's own
+/// `silu` runs nine tensor ops in its backward.
+pub fn silu(x: &Tensor) -> Result<Tensor> {
+    x.apply_op1(Silu)
+}
+
+struct Silu;
+
+/// Elements per parallel chunk of an element-wise op.
+const CHUNK: usize = 1 << 14;
+
+impl candle_core::CustomOp1 for Silu {
+    fn name(&self) -> &'static str {
+        "fused-silu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let data = conv::cpu_slice(storage, layout, "silu input")?;
+        let mut out = vec![0f32; data.len()];
+        conv::for_each_chunk(&mut out, CHUNK, |i, chunk| {
+            for (y, &x) in chunk.iter_mut().zip(&data[i * CHUNK..]) {
+                *y = x / (1.0 + (-x).exp());
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        // d/dx x·σ(x) = σ(x)·(1 + x·(1 − σ(x))).
+        let dx = conv::with_data(arg, "silu input", |x| {
+            conv::with_data(grad, "silu gradient", |g| {
+                let mut out = vec![0f32; x.len()];
+                conv::for_each_chunk(&mut out, CHUNK, |i, chunk| {
+                    let (x, g) = (&x[i * CHUNK..], &g[i * CHUNK..]);
+                    for ((d, &x), &g) in chunk.iter_mut().zip(x).zip(g) {
+                        let s = 1.0 / (1.0 + (-x).exp());
+                        *d = g * s * (1.0 + x * (1.0 - s));
+                    }
+                });
+                Ok(out)
+            })
+        })?;
+        Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
+    }
 }
 
 /// σ(x) = (1 + tanh(x/2)) / 2, composed so that it keeps its gradient.
@@ -347,42 +420,4 @@ pub fn missing_gradients(
         }
     }
     Ok(missing)
-}
-
-/// The paper's Adam: candle's AdamW with its default weight decay (0.01) turned off.
-pub fn adam(vars: impl IntoIterator<Item = Var>, learning_rate: f64) -> Result<candle_nn::AdamW> {
-    use candle_nn::Optimizer;
-    candle_nn::AdamW::new(
-        vars.into_iter().collect(),
-        candle_nn::ParamsAdamW {
-            lr: learning_rate,
-            weight_decay: 0.0,
-            ..Default::default()
-        },
-    )
-}
-
-/// Scales the gradients of `vars` so that their global L2 norm is at most `max_norm`; returns the
-/// norm before clipping.
-pub fn clip_grad_norm(
-    vars: &[Var],
-    grads: &mut candle_core::backprop::GradStore,
-    max_norm: f64,
-) -> Result<f64> {
-    let mut norm2 = 0.0f64;
-    for v in vars {
-        if let Some(g) = grads.get(v.as_tensor()) {
-            norm2 += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-        }
-    }
-    let norm = norm2.sqrt();
-    if norm > max_norm {
-        let factor = max_norm / norm;
-        for v in vars {
-            if let Some(g) = grads.remove(v.as_tensor()) {
-                grads.insert(v.as_tensor(), g.affine(factor, 0.0)?);
-            }
-        }
-    }
-    Ok(norm)
 }

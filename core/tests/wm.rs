@@ -19,6 +19,7 @@ fn config(block: BlockKind) -> TransformerConfig {
         max_len: 16,
         context: 8,
         block,
+        kernels: Default::default(),
     }
 }
 
@@ -323,6 +324,7 @@ fn tokenizer_shapes_at_64_and_128() {
             channels: 4,
             groups: 32,
             classes: 32,
+            kernels: Default::default(),
         };
         let tok = Tokenizer::new(&params, config).unwrap();
         let images = bev_batch(size, 2);
@@ -337,7 +339,6 @@ fn tokenizer_shapes_at_64_and_128() {
 
 #[test]
 fn tokenizer_overfits_a_tiny_batch_through_straight_through_samples() {
-    use candle_nn::Optimizer;
     use dynadreamer_core::wm::tokenizer::{Tokenizer, TokenizerConfig};
     let params = Params::seeded(2, &Device::Cpu);
     let config = TokenizerConfig {
@@ -345,10 +346,11 @@ fn tokenizer_overfits_a_tiny_batch_through_straight_through_samples() {
         channels: 8,
         groups: 32,
         classes: 32,
+        kernels: Default::default(),
     };
     let tok = Tokenizer::new(&params, config).unwrap();
     let images = bev_batch(64, 4);
-    let mut opt = dynadreamer_core::nn::adam(params.vars().into_values(), 2e-3).unwrap();
+    let mut opt = dynadreamer_core::optim::Adam::new(params.vars().into_values(), 2e-3).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let mut losses = Vec::new();
     for _ in 0..60 {
@@ -390,7 +392,6 @@ fn wm_batch(
 
 #[test]
 fn smoke_world_model_overfits_a_fixed_batch_and_sends_no_gradient_into_psi() {
-    use candle_nn::Optimizer;
     use dynadreamer_core::wm::model::{WmConfig, WmVariant, WorldModel};
     for variant in [
         WmVariant::Dynadreamer,
@@ -409,7 +410,8 @@ fn smoke_world_model_overfits_a_fixed_batch_and_sends_no_gradient_into_psi() {
         ))
         .unwrap();
         let batch = wm_batch(&config, Some(psi.as_tensor().clone()));
-        let mut opt = dynadreamer_core::nn::adam(params.vars().into_values(), 2e-3).unwrap();
+        let mut opt =
+            dynadreamer_core::optim::Adam::new(params.vars().into_values(), 2e-3).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(6);
         let mut totals = Vec::new();
         for step in 0..STEPS {
@@ -500,6 +502,50 @@ fn imagination_rolls_out_with_the_ego_dynamics_update_and_is_deterministic() {
         assert_eq!(
             a.rewards[t].to_vec1::<f32>().unwrap(),
             b2.rewards[t].to_vec1::<f32>().unwrap()
+        );
+    }
+}
+
+#[test]
+fn tokenizer_gemm_and_candle_kernels_give_the_same_loss_and_gradients() {
+    use dynadreamer_core::nn::Kernels;
+    use dynadreamer_core::wm::tokenizer::{Tokenizer, TokenizerConfig};
+    let images = bev_batch(64, 3);
+    let run = |conv: Kernels| {
+        let params = Params::seeded(4, &Device::Cpu);
+        let config = TokenizerConfig {
+            image: 64,
+            channels: 8,
+            groups: 8,
+            classes: 8,
+            kernels: conv,
+        };
+        let tok = Tokenizer::new(&params, config).unwrap();
+        let logits = tok.encode(&images).unwrap();
+        let decoded = tok.decode(&logits.flatten_from(1).unwrap()).unwrap();
+        let loss = tok.reconstruction_loss(&decoded, &images).unwrap();
+        let grads = loss.backward().unwrap();
+        let mut out = vec![loss.to_scalar::<f32>().unwrap()];
+        for (_, var) in params.vars() {
+            let g = grads.get(var.as_tensor()).unwrap();
+            out.push(
+                g.sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    .sqrt(),
+            );
+        }
+        out
+    };
+    let (gemm, candle) = (run(Kernels::Fast), run(Kernels::Candle));
+    assert_eq!(gemm.len(), candle.len());
+    for (i, (a, b)) in gemm.iter().zip(&candle).enumerate() {
+        assert!(
+            (a - b).abs() <= 1e-4 * b.abs().max(1e-3),
+            "entry {i}: gemm {a}, candle {b}"
         );
     }
 }

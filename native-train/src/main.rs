@@ -185,6 +185,18 @@ enum BenchCommand {
         preset: String,
         #[arg(long, default_value_t = 3)]
         updates: usize,
+        /// Also time candle's built-in kernels on the same model and batch.
+        #[arg(long)]
+        baseline: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The tokenizer's conv encoder and decoder training steps: candle's kernels and gemm.
+    Conv {
+        #[arg(long, default_value_t = 16)]
+        batch: usize,
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
         #[arg(long)]
         json: bool,
     },
@@ -202,6 +214,7 @@ enum BenchCommand {
 }
 
 fn main() -> Result<()> {
+    dynadreamer_train::tune_allocator();
     match Cli::parse().command {
         Command::Fleet { json } => {
             if json {
@@ -296,17 +309,64 @@ fn main() -> Result<()> {
                 BenchCommand::Wm {
                     preset,
                     updates,
+                    baseline,
                     json,
                 },
         } => {
-            let r = dynadreamer_train::wm_cmd::bench_wm(&preset, updates)?;
+            let r = dynadreamer_train::wm_cmd::bench_wm(&preset, updates, baseline)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
                 println!(
-                    "world model `{}` ({} params, batch {}×{}, {}²): {:.0} ms per update, {:.0} ms per imagination batch (16 steps), {:.1} GFLOP/s of a {:.1} GFLOP/s matmul peak",
-                    r.preset, r.params, r.batch, r.seq_len, r.image, r.ms_per_update, r.ms_per_imagination, r.gflops_per_sec, r.peak_gflops_per_sec
+                    "world model `{}` ({} params, batch {}×{}, {}², {} threads); matmul peak {:.1} GFLOP/s",
+                    r.preset, r.params, r.batch, r.seq_len, r.image, r.threads, r.peak_gflops_per_sec
                 );
+                for t in std::iter::once(&r.fast).chain(&r.baseline) {
+                    let p = &t.phases;
+                    println!(
+                        "  {:<6} {:.0} ms per update ({:.1} GFLOP/s), {:.0} ms per imagination batch (16 steps)",
+                        t.kernels, t.ms_per_update, t.gflops_per_sec, t.ms_per_imagination
+                    );
+                    for (name, ph) in [
+                        ("encoder", &p.encoder),
+                        ("decoder", &p.decoder),
+                        ("transformer", &p.transformer),
+                        ("heads", &p.heads),
+                        ("backward", &p.backward),
+                        ("optimiser", &p.optimiser),
+                    ] {
+                        println!(
+                            "    {name:<12} {:7.1} ms {:6.1} GFLOP/s",
+                            ph.ms, ph.gflops_per_sec
+                        );
+                    }
+                }
+                if let Some(x) = r.speedup {
+                    println!("  fast over candle: {x:.2}x per update");
+                }
+            }
+        }
+        Command::Bench {
+            what: BenchCommand::Conv { batch, reps, json },
+        } => {
+            let r = dynadreamer_train::speed_cmd::bench_conv(batch, reps)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "conv training step, batch {}, {}², channels {:?}, {} threads (median of {reps}); matmul peak {:.1} GFLOP/s",
+                    r.batch, r.image, r.channels, r.threads, r.peak_gflops_per_sec
+                );
+                for (name, c, g) in [
+                    ("encoder", &r.candle_encoder, &r.gemm_encoder),
+                    ("decoder", &r.candle_decoder, &r.gemm_decoder),
+                    ("encoder + decoder", &r.candle_both, &r.gemm_both),
+                ] {
+                    println!(
+                        "  {name:<18} candle {:7.1} ms {:5.1} GFLOP/s | gemm {:7.1} ms {:5.1} GFLOP/s | {:.2}x",
+                        c.ms, c.gflops_per_sec, g.ms, g.gflops_per_sec, c.ms / g.ms
+                    );
+                }
             }
         }
         Command::Bench {

@@ -5,12 +5,47 @@ use std::time::Instant;
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
-use candle_nn::Optimizer;
-use dynadreamer_core::nn::Params;
+use dynadreamer_core::nn::{Kernels, Params};
+use dynadreamer_core::optim::{clip_scale, grad_norm, Adam};
 use dynadreamer_core::wm::model::{WarmUp, WmBatch, WmConfig, WorldModel};
+use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
+
+/// Milliseconds and achieved GFLOP/s of one phase of an update.
+#[derive(Clone, Debug, Serialize)]
+pub struct Phase {
+    pub ms: f64,
+    pub gflops_per_sec: f64,
+}
+
+/// Where an update's time goes.
+#[derive(Clone, Debug, Serialize)]
+pub struct Phases {
+    pub encoder: Phase,
+    pub decoder: Phase,
+    pub transformer: Phase,
+    pub heads: Phase,
+    /// Backprop through everything (2 × forward FLOPs).
+    pub backward: Phase,
+    /// Gradient clipping and the Adam step (no FLOPs counted).
+    pub optimiser: Phase,
+}
+
+/// One kernel set's figures.
+#[derive(Clone, Debug, Serialize)]
+pub struct WmTiming {
+    /// `fast` (gemm convs, fused SiLU) or `candle` (candle 0.11's built-in ops).
+    pub kernels: String,
+    /// One update: loss, backward and Adam step on a (batch, seq_len) batch.
+    pub ms_per_update: f64,
+    /// One imagination batch: `batch` starts, K_ctx = 8 warm-up frames, horizon 16.
+    pub ms_per_imagination: f64,
+    /// Analytic forward FLOPs × 3 (forward + backward) per update, over the measured time.
+    pub gflops_per_sec: f64,
+    pub phases: Phases,
+}
 
 #[derive(Clone, Debug, Serialize)]
 pub struct WmBench {
@@ -20,15 +55,19 @@ pub struct WmBench {
     pub batch: usize,
     pub seq_len: usize,
     pub image: usize,
-    /// One update: loss, backward and Adam step on a (batch, seq_len) batch.
+    pub threads: usize,
     pub ms_per_update: f64,
-    /// One imagination batch: `batch` starts, K_ctx = 8 warm-up frames, horizon 16.
     pub ms_per_imagination: f64,
-    /// Analytic forward FLOPs × 3 (forward + backward) per update, over the measured time.
     pub gflops_per_sec: f64,
     /// Two-core f32 matmul (1024³) measured in the same run.
     pub peak_gflops_per_sec: f64,
     pub updates_timed: usize,
+    /// The default (fast) kernels; the top-level figures repeat them.
+    pub fast: WmTiming,
+    /// candle's built-in kernels on the same model and batch, when asked for (`--baseline`).
+    pub baseline: Option<WmTiming>,
+    /// baseline.ms_per_update / fast.ms_per_update.
+    pub speedup: Option<f64>,
 }
 
 pub fn preset(name: &str) -> Result<WmConfig> {
@@ -40,77 +79,128 @@ pub fn preset(name: &str) -> Result<WmConfig> {
     })
 }
 
+/// Analytic forward FLOPs of one update's batch, per phase.
+#[derive(Clone, Copy, Debug)]
+pub struct PhaseFlops {
+    pub encoder: f64,
+    pub decoder: f64,
+    pub transformer: f64,
+    pub heads: f64,
+}
+
+impl PhaseFlops {
+    pub fn new(c: &WmConfig) -> Self {
+        let frames = (c.batch * c.seq_len) as f64;
+        let t = &c.tokenizer;
+        let mut conv = 0.0;
+        let mut size = t.image;
+        let mut channels_in = 3;
+        for i in 0..t.layers() {
+            let out = t.channels << i;
+            let out_size = size / 2;
+            // An encoder conv and its mirrored transposed conv cost the same.
+            conv += 2.0 * 16.0 * (channels_in * out * out_size * out_size) as f64;
+            channels_in = out;
+            size = out_size;
+        }
+        let latent = t.latent() as f64;
+        let top = (t.channels << (t.layers() - 1)) as f64 * 16.0;
+        let d = c.width as f64;
+        let stem = (latent + 2.0) * d + d * d;
+        let blocks = c.layers as f64 * (4.0 * d * d + 8.0 * d * d); // attention projections, FFN
+        let attention = c.layers as f64 * 2.0 * (c.seq_len as f64) * d; // QKᵀ and AV per token
+        let heads = d * latent + d * d + d * c.reward_bins as f64 + d * d + d;
+        Self {
+            encoder: frames * (conv + 2.0 * top * latent),
+            decoder: frames * (conv + 2.0 * top * latent),
+            transformer: frames * (2.0 * (stem + blocks) + 2.0 * attention),
+            heads: frames * 2.0 * heads,
+        }
+    }
+
+    pub fn total(&self) -> f64 {
+        self.encoder + self.decoder + self.transformer + self.heads
+    }
+}
+
 /// Forward FLOPs of one update's batch: convs (encoder, decoder), stem, transformer, heads.
 pub fn forward_flops(c: &WmConfig) -> f64 {
-    let frames = (c.batch * c.seq_len) as f64;
-    let t = &c.tokenizer;
-    let mut conv = 0.0;
-    let mut size = t.image;
-    let mut channels_in = 3;
-    for i in 0..t.layers() {
-        let out = t.channels << i;
-        let out_size = size / 2;
-        // Encoder conv and its mirrored transposed conv cost the same.
-        conv += 2.0 * 2.0 * 16.0 * (channels_in * out * out_size * out_size) as f64;
-        channels_in = out;
-        size = out_size;
-    }
-    let latent = t.latent() as f64;
-    let top = (t.channels << (t.layers() - 1)) as f64 * 16.0;
-    let d = c.width as f64;
-    let linear_per_token = 2.0
-        * (top * latent * 2.0 // to_logits, from_latent
-        + (latent + 2.0) * d + d * d // stem
-        + c.layers as f64 * (4.0 * d * d + 8.0 * d * d) // attention projections, FFN
-        + d * latent + d * d + d * c.reward_bins as f64 + d * d + d); // heads
-    let attention = c.layers as f64 * 4.0 * (c.seq_len as f64) * d; // per token: QKᵀ and AV
-    frames * (conv + linear_per_token + attention)
+    PhaseFlops::new(c).total()
 }
 
-fn matmul_peak(device: &Device) -> Result<f64> {
-    let n = 1024;
-    let a = Tensor::ones((n, n), DType::F32, device)?;
-    let b = Tensor::ones((n, n), DType::F32, device)?;
-    let _ = a.matmul(&b)?;
-    let reps = 8;
-    let t0 = Instant::now();
-    for _ in 0..reps {
-        let _ = a.matmul(&b)?;
-    }
-    Ok(2.0 * (n as f64).powi(3) * reps as f64 / t0.elapsed().as_secs_f64() / 1e9)
-}
-
-pub fn bench_wm(preset_name: &str, updates: usize) -> Result<WmBench> {
-    let config = preset(preset_name)?;
+fn time_update(config: &WmConfig, updates: usize) -> Result<(WmTiming, usize)> {
     let device = Device::Cpu;
     let params = Params::seeded(0, &device);
     let wm = WorldModel::new(&params, config.clone())?;
     let count: usize = params.vars().values().map(|v| v.elem_count()).sum();
-    let mut opt = dynadreamer_core::nn::adam(params.vars().into_values(), config.learning_rate)?;
+    let vars: Vec<_> = params.vars().into_values().collect();
+    let mut opt = Adam::new(vars.clone(), config.learning_rate)?;
     let (b, t, s) = (config.batch, config.seq_len, config.tokenizer.image);
-    let images = Tensor::rand(0f32, 1.0, (b, t, 3, s, s), &device)?;
+    // The same batch for every kernel set: a fixed seed, not candle's unseeded CPU rng.
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut uniform = |n: usize, lo: f32, hi: f32| -> Vec<f32> {
+        (0..n).map(|_| rng.random_range(lo..hi)).collect()
+    };
+    let images = Tensor::from_vec(
+        uniform(b * t * 3 * s * s, 0.0, 1.0),
+        (b, t, 3, s, s),
+        &device,
+    )?;
+    let actions = Tensor::from_vec(uniform(b * t * 2, -1.0, 1.0), (b, t, 2), &device)?;
+    let psi = Tensor::from_vec(
+        uniform(b * t * config.context, -1.0, 1.0),
+        (b, t, config.context),
+        &device,
+    )?;
     let batch = WmBatch {
         images,
-        actions: Tensor::rand(-1f32, 1.0, (b, t, 2), &device)?,
+        actions,
         rewards: (0..b * t).map(|i| (i % 7) as f32 * 0.1).collect(),
         continues: Tensor::ones((b, t), DType::F32, &device)?,
-        psi: Some(Tensor::rand(-1f32, 1.0, (b, t, config.context), &device)?),
+        psi: Some(psi),
     };
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    // One warm-up update, then the timed ones.
-    let l = wm.losses(&batch, &mut rng)?;
-    opt.backward_step(&l.total)?;
-    let t0 = Instant::now();
-    for _ in 0..updates {
-        let l = wm.losses(&batch, &mut rng)?;
-        opt.backward_step(&l.total)?;
+    // Forward phases, backward, optimiser: seconds summed over the timed updates.
+    let mut sums = [0f64; 6];
+    for step in 0..=updates {
+        let mut last = Instant::now();
+        let mut forward = [0f64; 4];
+        let l = wm.losses_marked(&batch, &mut rng, |phase| {
+            forward[phase as usize] = last.elapsed().as_secs_f64();
+            last = Instant::now();
+        })?;
+        let t0 = Instant::now();
+        let grads = l.total.backward()?;
+        let backward = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let norm = grad_norm(&vars, &grads)?;
+        opt.step_scaled(&grads, clip_scale(norm, WM_GRAD_CLIP))?;
+        let optimiser = t1.elapsed().as_secs_f64();
+        // The first update warms caches and allocator; it is not timed.
+        if step > 0 {
+            for (sum, v) in sums
+                .iter_mut()
+                .zip(forward.iter().chain(&[backward, optimiser]))
+            {
+                *sum += v;
+            }
+        }
     }
-    let ms_update = t0.elapsed().as_secs_f64() * 1e3 / updates as f64;
+    let per = |secs: f64| secs * 1e3 / updates as f64;
+    let flops = PhaseFlops::new(config);
+    let phase = |secs: f64, flops: f64| Phase {
+        ms: per(secs),
+        gflops_per_sec: if flops > 0.0 {
+            flops / (secs / updates as f64) / 1e9
+        } else {
+            0.0
+        },
+    };
+    let ms_update = per(sums.iter().sum());
     let k_ctx = 8.min(t);
     let (frames, actions, psi) = batch.prefix(k_ctx)?;
-    let t1 = Instant::now();
     let reps = 3;
-    for _ in 0..reps {
+    let ms_imagine = crate::speed_cmd::median_ms(reps, || {
         wm.imagine(
             WarmUp {
                 frames: &frames,
@@ -122,21 +212,53 @@ pub fn bench_wm(preset_name: &str, updates: usize) -> Result<WmBench> {
             |h, _z| h.narrow(1, 0, 2)?.tanh(),
             |p, _a, _alive| Ok(p.clone()),
         )?;
-    }
-    let ms_imagine = t1.elapsed().as_secs_f64() * 1e3 / reps as f64;
-    let flops = 3.0 * forward_flops(&config);
+        Ok(())
+    })?;
+    let timing = WmTiming {
+        kernels: format!("{:?}", config.kernels).to_lowercase(),
+        ms_per_update: ms_update,
+        ms_per_imagination: ms_imagine,
+        gflops_per_sec: 3.0 * flops.total() / (ms_update / 1e3) / 1e9,
+        phases: Phases {
+            encoder: phase(sums[0], flops.encoder),
+            decoder: phase(sums[1], flops.decoder),
+            transformer: phase(sums[2], flops.transformer),
+            heads: phase(sums[3], flops.heads),
+            backward: phase(sums[4], 2.0 * flops.total()),
+            optimiser: phase(sums[5], 0.0),
+        },
+    };
+    Ok((timing, count))
+}
+
+/// `bench wm`: the fast kernels, and with `baseline` candle's built-in ones on the same model.
+pub fn bench_wm(preset_name: &str, updates: usize, baseline: bool) -> Result<WmBench> {
+    let config = preset(preset_name)?;
+    let updates = updates.max(1);
+    let (fast, count) = time_update(&config.clone().with_kernels(Kernels::Fast), updates)?;
+    let baseline = if baseline {
+        Some(time_update(&config.clone().with_kernels(Kernels::Candle), updates)?.0)
+    } else {
+        None
+    };
     Ok(WmBench {
         preset: preset_name.into(),
         variant: format!("{:?}", config.variant).to_lowercase(),
         params: count,
-        batch: b,
-        seq_len: t,
-        image: s,
-        ms_per_update: ms_update,
-        ms_per_imagination: ms_imagine,
-        gflops_per_sec: flops / (ms_update / 1e3) / 1e9,
-        peak_gflops_per_sec: matmul_peak(&device)?,
+        batch: config.batch,
+        seq_len: config.seq_len,
+        image: config.tokenizer.image,
+        threads: candle_core::utils::get_num_threads(),
+        ms_per_update: fast.ms_per_update,
+        ms_per_imagination: fast.ms_per_imagination,
+        gflops_per_sec: fast.gflops_per_sec,
+        peak_gflops_per_sec: crate::speed_cmd::matmul_peak(&Device::Cpu)?,
         updates_timed: updates,
+        speedup: baseline
+            .as_ref()
+            .map(|b| b.ms_per_update / fast.ms_per_update),
+        fast,
+        baseline,
     })
 }
 
@@ -298,7 +420,7 @@ pub fn train_offline(
     let params = Params::seeded(seed, &device);
     let wm = WorldModel::new(&params, config.clone())?;
     let vars: Vec<_> = params.vars().into_values().collect();
-    let mut opt = dynadreamer_core::nn::adam(vars.clone(), config.learning_rate)?;
+    let mut opt = Adam::new(vars.clone(), config.learning_rate)?;
     std::fs::create_dir_all(out)?;
     let mut log = std::fs::File::create(out.join("metrics.jsonl"))?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x3a7);
@@ -311,9 +433,9 @@ pub fn train_offline(
         let starts = sampler.random_starts(config.batch, &mut rng);
         let batch = sampler.batch(&starts, &config, &device)?;
         let l = wm.losses(&batch, &mut rng)?;
-        let mut grads = l.total.backward()?;
-        let norm = dynadreamer_core::nn::clip_grad_norm(&vars, &mut grads, WM_GRAD_CLIP)?;
-        opt.step(&grads)?;
+        let grads = l.total.backward()?;
+        let norm = grad_norm(&vars, &grads)?;
+        opt.step_scaled(&grads, clip_scale(norm, WM_GRAD_CLIP))?;
         let scalar = |t: &Tensor| t.to_scalar::<f32>();
         let line = serde_json::json!({
             "update": u, "total": scalar(&l.total)?, "reconstruction": scalar(&l.reconstruction)?,

@@ -4,7 +4,7 @@ use dynadreamer_train::wm_cmd;
 
 #[test]
 fn bench_wm_reports_positive_figures() {
-    let r = wm_cmd::bench_wm("smoke", 1).unwrap();
+    let r = wm_cmd::bench_wm("smoke", 1, true).unwrap();
     let json = serde_json::to_value(&r).unwrap();
     for key in [
         "ms_per_update",
@@ -16,7 +16,20 @@ fn bench_wm_reports_positive_figures() {
     }
     assert!(json["params"].as_u64().unwrap() > 10_000);
     assert_eq!(json["preset"], "smoke");
-    assert!(wm_cmd::bench_wm("giant", 1)
+    let phases = &json["fast"]["phases"];
+    for phase in [
+        "encoder",
+        "decoder",
+        "transformer",
+        "heads",
+        "backward",
+        "optimiser",
+    ] {
+        assert!(phases[phase]["ms"].as_f64().unwrap() > 0.0, "{phase}");
+    }
+    assert_eq!(json["baseline"]["kernels"], "candle");
+    assert!(json["speedup"].as_f64().unwrap() > 0.0);
+    assert!(wm_cmd::bench_wm("giant", 1, false)
         .unwrap_err()
         .to_string()
         .contains("unknown preset"));

@@ -1,8 +1,8 @@
 //! Training of the ego-dynamics module on logged driving: Adam (no weight decay) on
 //! α_aux·L_aux + α_param·L_param with global-norm clipping, origins drawn from a seeded stream.
 
+use crate::optim::{clip_scale, grad_norm, Adam};
 use candle_core::{Result, Var};
-use candle_nn::{AdamW, Optimizer};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -20,7 +20,7 @@ pub struct UpdateLosses {
 
 pub struct Trainer {
     pub model: EgoDynamics,
-    optimiser: AdamW,
+    optimiser: Adam,
     vars: Vec<Var>,
     origins: Vec<usize>,
     rng: ChaCha8Rng,
@@ -30,7 +30,7 @@ pub struct Trainer {
 impl Trainer {
     pub fn new(model: EgoDynamics, data: &Dataset) -> Result<Self> {
         let vars: Vec<Var> = model.vars().into_values().collect();
-        let optimiser = crate::nn::adam(vars.clone(), model.config.learning_rate)?;
+        let optimiser = Adam::new(vars.clone(), model.config.learning_rate)?;
         let origins = data.origins();
         if origins.is_empty() {
             return Err(candle_core::Error::Msg(
@@ -61,9 +61,10 @@ impl Trainer {
             .collect();
         let batch = data.batch(&idx, c.window, c.k_pred, self.model.device())?;
         let (losses, _) = self.model.losses(&batch)?;
-        let mut grads = losses.total.backward()?;
-        let norm = crate::nn::clip_grad_norm(&self.vars, &mut grads, c.grad_clip)?;
-        self.optimiser.step(&grads)?;
+        let grads = losses.total.backward()?;
+        let norm = grad_norm(&self.vars, &grads)?;
+        self.optimiser
+            .step_scaled(&grads, clip_scale(norm, c.grad_clip))?;
         self.updates += 1;
         Ok(UpdateLosses {
             total: losses.total.to_scalar()?,

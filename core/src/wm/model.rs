@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use super::dist::{kl_losses, straight_through_sample, two_hot_loss, unimix_probs, TwoHot};
 use super::tokenizer::{Tokenizer, TokenizerConfig};
 use super::transformer::{BlockKind, KvCache, Transformer, TransformerConfig};
-use crate::nn::{layer_norm, Activation, Linear, Mlp, Params};
+use crate::nn::{layer_norm, silu_with, Activation, Kernels, Linear, Mlp, Params};
 
 /// Which world model the same code builds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -67,6 +67,10 @@ pub struct WmConfig {
     pub beta_rep: f64,
     pub learning_rate: f64,
     pub reward_bins: usize,
+    /// Kernels of the stem and the Transformer's FFN (the tokenizer has its own setting;
+    /// `with_kernels` sets both).
+    #[serde(default)]
+    pub kernels: Kernels,
 }
 
 impl WmConfig {
@@ -79,6 +83,7 @@ impl WmConfig {
                 channels: 32,
                 groups: 32,
                 classes: 32,
+                kernels: Kernels::Fast,
             },
             layers: 2,
             width: 512,
@@ -92,6 +97,7 @@ impl WmConfig {
             beta_rep: 0.1,
             learning_rate: 1e-4,
             reward_bins: 255,
+            kernels: Kernels::Fast,
         }
     }
 
@@ -103,6 +109,7 @@ impl WmConfig {
                 channels: 32,
                 groups: 32,
                 classes: 32,
+                kernels: Kernels::Fast,
             },
             width: 256,
             heads: 4,
@@ -120,6 +127,7 @@ impl WmConfig {
                 channels: 4,
                 groups: 8,
                 classes: 8,
+                kernels: Kernels::Fast,
             },
             layers: 1,
             width: 32,
@@ -142,7 +150,15 @@ impl WmConfig {
             max_len: self.seq_len.max(64),
             context: self.context,
             block: self.variant.block(),
+            kernels: self.kernels,
         }
+    }
+
+    /// The same model computed with other kernels.
+    pub fn with_kernels(mut self, kernels: Kernels) -> Self {
+        self.kernels = kernels;
+        self.tokenizer.kernels = kernels;
+        self
     }
 }
 
@@ -169,6 +185,19 @@ impl WmBatch {
             self.psi.as_ref().map(|p| p.narrow(1, 0, k)).transpose()?,
         ))
     }
+}
+
+/// Forward phases of a world-model update, in order.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WmPhase {
+    /// Conv encoder, posterior and its straight-through sample.
+    Encoder,
+    /// Transposed-conv decoder and the reconstruction loss.
+    Decoder,
+    /// Stem and causal Transformer.
+    Transformer,
+    /// Prior, reward and continuation heads and the remaining loss terms.
+    Heads,
 }
 
 /// Named world-model losses.
@@ -235,7 +264,10 @@ impl WorldModel {
             }
             _ => Tensor::cat(&[z, actions], D::Minus1)?,
         };
-        let h = layer_norm(&self.stem_in.forward(&input)?, 1e-5)?.silu()?;
+        let h = silu_with(
+            &layer_norm(&self.stem_in.forward(&input)?, 1e-5)?,
+            self.config.kernels,
+        )?;
         layer_norm(&self.stem_out.forward(&h)?, 1e-5)
     }
 
@@ -278,17 +310,30 @@ impl WorldModel {
 
     /// Eq. `eq:wm-loss` on a batch.
     pub fn losses(&self, batch: &WmBatch, rng: &mut ChaCha8Rng) -> Result<WmLosses> {
+        self.losses_marked(batch, rng, |_| {})
+    }
+
+    /// `losses`, calling `mark(phase)` as each forward phase completes (for profiling).
+    pub fn losses_marked(
+        &self,
+        batch: &WmBatch,
+        rng: &mut ChaCha8Rng,
+        mut mark: impl FnMut(WmPhase),
+    ) -> Result<WmLosses> {
         let (b, t, ch, hgt, wid) = batch.images.dims5()?;
         let c = &self.config.tokenizer;
         let frames = batch.images.reshape((b * t, ch, hgt, wid))?;
         let posterior = unimix_probs(&self.tokenizer.encode(&frames)?, self.config.unimix)?;
         let z = straight_through_sample(&posterior, rng)?.reshape((b * t, c.latent()))?;
+        mark(WmPhase::Encoder);
         let decoded = self.tokenizer.decode(&z)?;
         let reconstruction = self.tokenizer.reconstruction_loss(&decoded, &frames)?;
+        mark(WmPhase::Decoder);
         let z = z.reshape((b, t, c.latent()))?;
         let psi = batch.psi.as_ref().map(Tensor::detach);
         let tokens = self.embed(&z, &batch.actions, psi.as_ref())?;
         let h = self.sequence(&tokens, psi.as_ref(), &mut KvCache::new())?;
+        mark(WmPhase::Transformer);
         // Prior from h_t against the posterior of t + 1.
         let prior = self.prior(&h.narrow(1, 0, t - 1)?)?;
         let post_next = posterior
@@ -309,6 +354,7 @@ impl WorldModel {
         let total = reconstruction.add(&reward)?.add(&continuation)?;
         let total = total.add(&dynamics.affine(self.config.beta_dyn, 0.0)?)?;
         let total = total.add(&representation.affine(self.config.beta_rep, 0.0)?)?;
+        mark(WmPhase::Heads);
         Ok(WmLosses {
             total,
             reconstruction,

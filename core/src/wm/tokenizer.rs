@@ -7,7 +7,8 @@
 use candle_core::{Result, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::nn::{Init, Linear, Params};
+use crate::conv;
+use crate::nn::{silu_with, Init, Kernels, Linear, Params};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -19,6 +20,9 @@ pub struct TokenizerConfig {
     /// Categorical groups × classes of the latent (32 × 32).
     pub groups: usize,
     pub classes: usize,
+    /// Which kernels run the convolutions and SiLUs (same numbers; `candle` is the reference).
+    #[serde(default)]
+    pub kernels: Kernels,
 }
 
 impl TokenizerConfig {
@@ -37,10 +41,16 @@ struct Conv {
     weight: Tensor,
     bias: Tensor,
     transposed: bool,
+    backend: Kernels,
 }
 
 impl Conv {
-    fn new(p: &Params, inputs: usize, outputs: usize, transposed: bool) -> Result<Self> {
+    fn new(
+        p: &Params,
+        (inputs, outputs): (usize, usize),
+        transposed: bool,
+        backend: Kernels,
+    ) -> Result<Self> {
         let fan_in = inputs * 16;
         let shape = if transposed {
             [inputs, outputs, 4, 4]
@@ -51,10 +61,17 @@ impl Conv {
             weight: p.get(&shape, "weight", Init::FanIn(fan_in))?,
             bias: p.get(&[outputs], "bias", Init::FanIn(fan_in))?,
             transposed,
+            backend,
         })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (w, b) = (&self.weight, &self.bias);
+        match (self.backend, self.transposed) {
+            (Kernels::Fast, false) => return conv::conv2d(x, w, b, 2, 1),
+            (Kernels::Fast, true) => return conv::conv_transpose2d(x, w, b, 2, 1),
+            (Kernels::Candle, _) => {}
+        }
         let y = if self.transposed {
             x.conv_transpose2d(&self.weight, 1, 0, 2, 1)?
         } else {
@@ -86,7 +103,12 @@ impl Tokenizer {
         let mut encoder = Vec::new();
         let mut inputs = 3;
         for (i, &w) in widths.iter().enumerate() {
-            encoder.push(Conv::new(&p.pp(&format!("encoder.{i}")), inputs, w, false)?);
+            encoder.push(Conv::new(
+                &p.pp(&format!("encoder.{i}")),
+                (inputs, w),
+                false,
+                config.kernels,
+            )?);
             inputs = w;
         }
         let top = widths[n - 1];
@@ -97,7 +119,12 @@ impl Tokenizer {
         for i in 0..n {
             let from = widths[n - 1 - i];
             let to = if i + 1 < n { widths[n - 2 - i] } else { 3 };
-            decoder.push(Conv::new(&p.pp(&format!("decoder.{i}")), from, to, true)?);
+            decoder.push(Conv::new(
+                &p.pp(&format!("decoder.{i}")),
+                (from, to),
+                true,
+                config.kernels,
+            )?);
         }
         Ok(Self {
             config,
@@ -119,7 +146,7 @@ impl Tokenizer {
         }
         let mut x = images.clone();
         for conv in &self.encoder {
-            x = conv.forward(&x)?.silu()?;
+            x = silu_with(&conv.forward(&x)?, self.config.kernels)?;
         }
         self.to_logits.forward(&x.flatten_from(1)?)?.reshape((
             batch,
@@ -132,15 +159,12 @@ impl Tokenizer {
     pub fn decode(&self, latent: &Tensor) -> Result<Tensor> {
         let batch = latent.dim(0)?;
         let top = self.config.channels << (self.config.layers() - 1);
-        let mut x = self
-            .from_latent
-            .forward(latent)?
-            .silu()?
+        let mut x = silu_with(&self.from_latent.forward(latent)?, self.config.kernels)?
             .reshape((batch, top, 4, 4))?;
         for (i, conv) in self.decoder.iter().enumerate() {
             x = conv.forward(&x)?;
             if i + 1 < self.decoder.len() {
-                x = x.silu()?;
+                x = silu_with(&x, self.config.kernels)?;
             }
         }
         Ok(x)

@@ -16,7 +16,7 @@
 use candle_core::{Result, Tensor, D};
 use serde::{Deserialize, Serialize};
 
-use crate::nn::{layer_norm, Init, Linear, Params};
+use crate::nn::{layer_norm, silu_with, Init, Kernels, Linear, Params};
 
 /// LayerNorm ε.
 const LN_EPS: f64 = 1e-5;
@@ -46,6 +46,7 @@ pub struct TransformerConfig {
     /// |ψ| for modulated blocks.
     pub context: usize,
     pub block: BlockKind,
+    pub kernels: Kernels,
 }
 
 /// Keys and values of every layer for the tokens seen so far: (batch, heads, len, head_dim).
@@ -132,6 +133,7 @@ struct Block {
     adaln_attn: Option<AdaLn>,
     adaln_ffn: Option<AdaLn>,
     premod: Option<Linear>,
+    kernels: Kernels,
     // Post-norm blocks.
     norm_attn: Option<AffineNorm>,
     norm_ffn: Option<AffineNorm>,
@@ -171,11 +173,13 @@ impl Block {
             } else {
                 Some(AffineNorm::new(&p.pp("norm_ffn"), d)?)
             },
+            kernels: c.kernels,
         })
     }
 
     fn ffn(&self, x: &Tensor) -> Result<Tensor> {
-        self.ffn_out.forward(&self.ffn_in.forward(x)?.silu()?)
+        self.ffn_out
+            .forward(&silu_with(&self.ffn_in.forward(x)?, self.kernels)?)
     }
 }
 

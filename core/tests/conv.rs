@@ -1,0 +1,264 @@
+//! The gemm convolutions equal candle's built-in ops, forward and backward, and their
+//! gradients agree with central finite differences.
+
+use candle_core::{Device, Tensor, Var};
+use dynadreamer_core::conv;
+
+fn rel_diff(a: &Tensor, b: &Tensor) -> f32 {
+    let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+    let scale = b.abs().unwrap().max_all().unwrap();
+    diff.to_scalar::<f32>().unwrap() / scale.to_scalar::<f32>().unwrap().max(1e-6)
+}
+
+fn random(shape: &[usize], seed: u64) -> Tensor {
+    // A deterministic pseudo-random fill keeps failures reproducible.
+    let n: usize = shape.iter().product();
+    let mut state = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+    let values: Vec<f32> = (0..n)
+        .map(|_| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+        })
+        .collect();
+    Tensor::from_vec(values, shape, &Device::Cpu).unwrap()
+}
+
+struct Case {
+    input: [usize; 4],
+    outputs: usize,
+    kernel: usize,
+    stride: usize,
+    pad: usize,
+}
+
+const CASES: [Case; 4] = [
+    // The tokenizer's layers: kernel 4, stride 2, padding 1.
+    Case {
+        input: [3, 3, 16, 16],
+        outputs: 8,
+        kernel: 4,
+        stride: 2,
+        pad: 1,
+    },
+    Case {
+        input: [2, 8, 8, 8],
+        outputs: 16,
+        kernel: 4,
+        stride: 2,
+        pad: 1,
+    },
+    // Odd sizes, stride 1 and 3, no padding, rectangular images.
+    Case {
+        input: [2, 5, 9, 7],
+        outputs: 4,
+        kernel: 3,
+        stride: 1,
+        pad: 1,
+    },
+    Case {
+        input: [1, 2, 12, 9],
+        outputs: 3,
+        kernel: 3,
+        stride: 3,
+        pad: 0,
+    },
+];
+
+/// Gradients of Σ (y ⊙ r) for a fixed random r, from the gemm op and from candle's op.
+fn grads(
+    f: impl Fn(&Tensor, &Tensor, &Tensor) -> Tensor,
+    x: &Var,
+    w: &Var,
+    b: &Var,
+    seed: u64,
+) -> (Tensor, [Tensor; 3]) {
+    let y = f(x.as_tensor(), w.as_tensor(), b.as_tensor());
+    let r = random(y.dims(), seed);
+    let loss = (&y * &r).unwrap().sum_all().unwrap();
+    let g = loss.backward().unwrap();
+    let get = |v: &Var| g.get(v.as_tensor()).unwrap().clone();
+    (y, [get(x), get(w), get(b)])
+}
+
+fn candle_conv(x: &Tensor, w: &Tensor, b: &Tensor, c: &Case) -> Tensor {
+    let o = b.dim(0).unwrap();
+    x.conv2d(w, c.pad, c.stride, 1, 1)
+        .unwrap()
+        .broadcast_add(&b.reshape((1, o, 1, 1)).unwrap())
+        .unwrap()
+}
+
+fn candle_transpose(x: &Tensor, w: &Tensor, b: &Tensor, c: &Case) -> Tensor {
+    let o = b.dim(0).unwrap();
+    x.conv_transpose2d(w, c.pad, 0, c.stride, 1)
+        .unwrap()
+        .broadcast_add(&b.reshape((1, o, 1, 1)).unwrap())
+        .unwrap()
+}
+
+#[test]
+fn conv2d_matches_candle_forward_and_backward() {
+    for (i, c) in CASES.iter().enumerate() {
+        let seed = 10 * i as u64;
+        let x = Var::from_tensor(&random(&c.input, seed)).unwrap();
+        let w = Var::from_tensor(&random(
+            &[c.outputs, c.input[1], c.kernel, c.kernel],
+            seed + 1,
+        ))
+        .unwrap();
+        let b = Var::from_tensor(&random(&[c.outputs], seed + 2)).unwrap();
+        let (y, g) = grads(
+            |x, w, b| conv::conv2d(x, w, b, c.stride, c.pad).unwrap(),
+            &x,
+            &w,
+            &b,
+            seed + 3,
+        );
+        let (y_ref, g_ref) = grads(|x, w, b| candle_conv(x, w, b, c), &x, &w, &b, seed + 3);
+        assert_eq!(y.dims(), y_ref.dims(), "case {i}");
+        assert!(
+            rel_diff(&y, &y_ref) < 1e-5,
+            "case {i}: forward {}",
+            rel_diff(&y, &y_ref)
+        );
+        for (name, (a, r)) in ["input", "weight", "bias"].iter().zip(g.iter().zip(&g_ref)) {
+            assert!(
+                rel_diff(a, r) < 1e-4,
+                "case {i}: {name} gradient {}",
+                rel_diff(a, r)
+            );
+        }
+    }
+}
+
+#[test]
+fn conv_transpose2d_matches_candle_forward_and_backward() {
+    for (i, c) in CASES.iter().enumerate() {
+        let seed = 100 + 10 * i as u64;
+        // The transposed op reads the conv's output side: its input has `outputs` channels.
+        let [n, _, h, w_] = c.input;
+        let small = [
+            n,
+            c.outputs,
+            (h + 2 * c.pad - c.kernel) / c.stride + 1,
+            (w_ + 2 * c.pad - c.kernel) / c.stride + 1,
+        ];
+        let x = Var::from_tensor(&random(&small, seed)).unwrap();
+        let w = Var::from_tensor(&random(
+            &[c.outputs, c.input[1], c.kernel, c.kernel],
+            seed + 1,
+        ))
+        .unwrap();
+        let b = Var::from_tensor(&random(&[c.input[1]], seed + 2)).unwrap();
+        let (y, g) = grads(
+            |x, w, b| conv::conv_transpose2d(x, w, b, c.stride, c.pad).unwrap(),
+            &x,
+            &w,
+            &b,
+            seed + 3,
+        );
+        let (y_ref, g_ref) = grads(|x, w, b| candle_transpose(x, w, b, c), &x, &w, &b, seed + 3);
+        assert_eq!(y.dims(), y_ref.dims(), "case {i}");
+        assert!(
+            rel_diff(&y, &y_ref) < 1e-5,
+            "case {i}: forward {}",
+            rel_diff(&y, &y_ref)
+        );
+        for (name, (a, r)) in ["input", "weight", "bias"].iter().zip(g.iter().zip(&g_ref)) {
+            assert!(
+                rel_diff(a, r) < 1e-4,
+                "case {i}: {name} gradient {}",
+                rel_diff(a, r)
+            );
+        }
+    }
+}
+
+/// Central differences of L = Σ (y ⊙ r) at a few coordinates of input, weight and bias.
+#[test]
+fn gradients_agree_with_finite_differences() {
+    for transposed in [false, true] {
+        // conv: (3, 3, 16, 16) → (3, 8, 8, 8); transposed: (3, 8, 8, 8) → (3, 3, 16, 16); the
+        // weight is (8, 3, 4, 4) for both.
+        let (x_shape, b_len) = if transposed {
+            ([3, 8, 8, 8], 3)
+        } else {
+            ([3, 3, 16, 16], 8)
+        };
+        let tensors = [
+            random(&x_shape, 7),
+            random(&[8, 3, 4, 4], 8),
+            random(&[b_len], 9),
+        ];
+        let op = |x: &Tensor, w: &Tensor, b: &Tensor| {
+            if transposed {
+                conv::conv_transpose2d(x, w, b, 2, 1).unwrap()
+            } else {
+                conv::conv2d(x, w, b, 2, 1).unwrap()
+            }
+        };
+        let vars = tensors.clone().map(|t| Var::from_tensor(&t).unwrap());
+        let (y, g) = grads(op, &vars[0], &vars[1], &vars[2], 5);
+        let r = random(y.dims(), 5);
+        let loss = |args: &[Tensor]| -> f64 {
+            let y = op(&args[0], &args[1], &args[2]);
+            (y * &r)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap() as f64
+        };
+        let eps = 1e-2f32;
+        for (which, grad) in g.iter().enumerate() {
+            let flat = tensors[which]
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let analytic = grad.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            for &index in &[0, flat.len() / 3, flat.len() - 1] {
+                let eval = |delta: f32| {
+                    let mut v = flat.clone();
+                    v[index] += delta;
+                    let mut args = tensors.clone();
+                    args[which] =
+                        Tensor::from_vec(v, tensors[which].shape(), &Device::Cpu).unwrap();
+                    loss(&args)
+                };
+                let numeric = (eval(eps) - eval(-eps)) / (2.0 * eps as f64);
+                let a = analytic[index] as f64;
+                assert!(
+                    (numeric - a).abs() <= 2e-2 * a.abs().max(1.0),
+                    "transposed {transposed}, tensor {which}, index {index}: analytic {a}, numeric {numeric}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn constant_input_gets_no_gradient_and_bad_shapes_are_errors() {
+    let x = random(&[2, 3, 8, 8], 1);
+    let w = Var::from_tensor(&random(&[4, 3, 4, 4], 2)).unwrap();
+    let b = Var::from_tensor(&random(&[4], 3)).unwrap();
+    let y = conv::conv2d(&x, w.as_tensor(), b.as_tensor(), 2, 1).unwrap();
+    let g = y.sum_all().unwrap().backward().unwrap();
+    assert!(g.get(&x).is_none());
+    assert!(g.get(w.as_tensor()).is_some());
+    // Bias of the wrong length, input channels that do not match, a kernel larger than the image.
+    let bad_bias = random(&[5], 4);
+    let err = conv::conv2d(&x, w.as_tensor(), &bad_bias, 2, 1)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("bias"), "{err}");
+    let wrong_channels = random(&[2, 5, 8, 8], 5);
+    assert!(conv::conv2d(&wrong_channels, w.as_tensor(), b.as_tensor(), 2, 1).is_err());
+    let tiny = random(&[1, 3, 2, 2], 6);
+    let err = conv::conv2d(&tiny, w.as_tensor(), b.as_tensor(), 2, 0)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("do not fit"), "{err}");
+}
