@@ -2,7 +2,7 @@
 //! DESIGN.md §5). candle 0.11 runs the input gradient of `conv2d` and the forward of
 //! `conv_transpose2d` through a direct kernel without gemm, which keeps a training step at
 //! 12-15% of this machine's peak; here both ops are candle `CustomOp3`s over (input, weight,
-//! bias) whose forward and backward are im2col / col2im around one large gemm each.
+//! bias) whose forward and backward are a few large gemms.
 //!
 //! Layouts (all f32, row-major, contiguous):
 //! - conv2d: input (N, C, H, W), weight (O, C, k, k), bias (O) → (N, O, Hₒ, Wₒ) with
@@ -10,9 +10,16 @@
 //! - conv_transpose2d: input (N, C, h, w), weight (C, O, k, k), bias (O) → (N, O, H, W) with
 //!   H = (h − 1)s − 2p + k; it is the adjoint of conv2d in its input.
 //!
-//! The column matrix of an image has one row per (channel, kernel row, kernel column) and one
-//! column per (image, output row, output column), so the whole batch is one gemm and the
-//! weight gradient is a single reduction over every output position.
+//! Method (implicit gemm, no im2col): with q = k/s (the kernel must be a multiple of the
+//! stride), the padded image is rearranged space-to-depth into a matrix X with one row per
+//! (channel, row phase r, column phase t) and one column per (image, block row i, block column
+//! j) on a grid of Hₒ + q − 1 by Wₒ + q − 1 blocks. Tap (a, b) of the kernel then reads X
+//! shifted by the constant column offset a·(Wₒ + q − 1) + b, so
+//!   Y = Σ_{a,b < q} W_ab · X[:, offset_ab ..]
+//! on the same grid, where W_ab (O × C·s²) holds w[o][c][a·s + r][b·s + t]. Grid columns
+//! outside the Hₒ × Wₒ outputs are computed and dropped (their gradient is zero). The input
+//! gradient is Σ W_abᵀ · dY added at those offsets, the weight gradient dY · X[:, offset_ab..]ᵀ;
+//! X is never expanded k² times as im2col would.
 
 use std::sync::Mutex;
 
@@ -22,23 +29,26 @@ fn fail<T>(message: String) -> Result<T> {
     Err(candle_core::Error::Msg(message))
 }
 
-/// The image side of an im2col pair: a batch of `channels`-plane images of `height × width`
-/// read by a `kernel × kernel` window with `stride` and zero `pad`, giving `out_h × out_w`
-/// positions.
+/// The large image side of a convolution: N images of C channels, H × W, read by a k × k
+/// kernel with stride s and zero padding p into Hₒ × Wₒ outputs.
 #[derive(Clone, Copy, Debug, PartialEq)]
-struct Geometry {
+struct Plan {
     batch: usize,
     channels: usize,
     height: usize,
     width: usize,
     out_h: usize,
     out_w: usize,
-    kernel: usize,
     stride: usize,
     pad: usize,
+    /// Kernel taps per dimension after space-to-depth: k / s.
+    taps: usize,
+    /// Block grid: Hₒ + q − 1 by Wₒ + q − 1.
+    grid_h: usize,
+    grid_w: usize,
 }
 
-impl Geometry {
+impl Plan {
     fn new(
         (batch, channels, height, width): (usize, usize, usize, usize),
         kernel: usize,
@@ -50,114 +60,357 @@ impl Geometry {
                 "conv: kernel {kernel}, stride {stride}, padding {pad} do not fit a {height}×{width} image"
             ));
         }
+        if !kernel.is_multiple_of(stride) {
+            return fail(format!(
+                "conv: kernel {kernel} is not a multiple of stride {stride}"
+            ));
+        }
+        let (out_h, out_w) = (
+            (height + 2 * pad - kernel) / stride + 1,
+            (width + 2 * pad - kernel) / stride + 1,
+        );
+        let taps = kernel / stride;
         Ok(Self {
             batch,
             channels,
             height,
             width,
-            out_h: (height + 2 * pad - kernel) / stride + 1,
-            out_w: (width + 2 * pad - kernel) / stride + 1,
-            kernel,
+            out_h,
+            out_w,
             stride,
             pad,
+            taps,
+            grid_h: out_h + taps - 1,
+            grid_w: out_w + taps - 1,
         })
     }
 
-    /// Rows of the column matrix: C·k².
+    /// Rows of X: C·s².
     fn rows(&self) -> usize {
-        self.channels * self.kernel * self.kernel
+        self.channels * self.stride * self.stride
     }
 
-    /// Output positions of one image.
-    fn positions(&self) -> usize {
-        self.out_h * self.out_w
-    }
-
-    /// Columns of the column matrix: N·Hₒ·Wₒ.
+    /// Grid columns: N·grid_h·grid_w.
     fn columns(&self) -> usize {
-        self.batch * self.positions()
+        self.batch * self.grid_h * self.grid_w
+    }
+
+    /// Row length of X: the grid plus the largest tap offset, so every shifted view fits.
+    fn stored_columns(&self) -> usize {
+        self.columns() + self.offset(self.taps - 1, self.taps - 1)
+    }
+
+    fn offset(&self, a: usize, b: usize) -> usize {
+        a * self.grid_w + b
     }
 
     fn image_len(&self) -> usize {
         self.batch * self.channels * self.height * self.width
     }
 
-    /// Output indices o in [lo, hi) whose input index o·s + offset − p lies in [0, len).
-    fn valid(&self, out_len: usize, len: usize, offset: usize) -> (usize, usize) {
+    /// Block indices j in [lo, hi) whose pixel j·s + phase − p lies inside [0, len).
+    fn valid(&self, blocks: usize, len: usize, phase: usize) -> (usize, usize) {
         let s = self.stride;
-        let lo = self.pad.saturating_sub(offset).div_ceil(s);
-        let hi = if len + self.pad > offset {
-            ((len + self.pad - offset - 1) / s + 1).min(out_len)
+        let lo = self.pad.saturating_sub(phase).div_ceil(s);
+        let hi = if len + self.pad > phase {
+            ((len + self.pad - phase - 1) / s + 1).min(blocks)
         } else {
             0
         };
         (lo.min(hi), hi)
     }
 
-    /// Visits every (image, output row) line of column-matrix row `row` that overlaps the
-    /// image: `f(n, c, ih, oh, ow_lo, count, iw_lo)` where output columns ow_lo..ow_lo + count
-    /// read input columns iw_lo, iw_lo + s, …
-    fn for_each_line(
-        &self,
-        row: usize,
-        mut f: impl FnMut(usize, usize, usize, usize, usize, usize, usize),
-    ) {
-        let k = self.kernel;
-        let (c, ki, kj) = (row / (k * k), (row / k) % k, row % k);
-        let (oh_lo, oh_hi) = self.valid(self.out_h, self.height, ki);
-        let (ow_lo, ow_hi) = self.valid(self.out_w, self.width, kj);
-        if ow_lo >= ow_hi {
+    /// Visits every (row of X, image, block row) line that overlaps the image:
+    /// `f(line offset in X's row, image offset of its first pixel, count)`, where grid columns
+    /// j_lo.. read pixels with stride s.
+    fn for_each_line(&self, row: usize, mut f: impl FnMut(usize, usize, usize)) {
+        let s = self.stride;
+        let (c, r, t) = (row / (s * s), (row / s) % s, row % s);
+        let (i_lo, i_hi) = self.valid(self.grid_h, self.height, r);
+        let (j_lo, j_hi) = self.valid(self.grid_w, self.width, t);
+        if j_lo >= j_hi {
             return;
         }
-        let iw_lo = ow_lo * self.stride + kj - self.pad;
+        let iw = j_lo * s + t - self.pad;
+        let plane = self.height * self.width;
         for n in 0..self.batch {
-            for oh in oh_lo..oh_hi {
-                let ih = oh * self.stride + ki - self.pad;
-                f(n, c, ih, oh, ow_lo, ow_hi - ow_lo, iw_lo);
+            for i in i_lo..i_hi {
+                let ih = i * s + r - self.pad;
+                let line = (n * self.grid_h + i) * self.grid_w + j_lo;
+                let pixel = (n * self.channels + c) * plane + ih * self.width + iw;
+                f(line, pixel, j_hi - j_lo);
             }
         }
     }
 
-    /// cols[(c·k + i)·k + j][(n·Hₒ + oh)·Wₒ + ow] = image[n][c][oh·s + i − p][ow·s + j − p],
-    /// zero where the window reads padding.
-    fn im2col(&self, image: &[f32]) -> Vec<f32> {
-        let (s, w, l) = (self.stride, self.width, self.positions());
-        let (hw, chw) = (self.height * w, self.channels * self.height * w);
-        let mut cols = vec![0f32; self.rows() * self.columns()];
-        for_each_chunk(&mut cols, self.columns(), |row, line| {
-            self.for_each_line(row, |n, c, ih, oh, ow_lo, count, iw_lo| {
-                let src = &image[n * chw + c * hw + ih * w + iw_lo..];
-                let dst = &mut line[n * l + oh * self.out_w + ow_lo..][..count];
-                gather(s, src, dst);
+    /// Space-to-depth: X[(c·s + r)·s + t][(n·grid_h + i)·grid_w + j] =
+    /// image[n][c][i·s + r − p][j·s + t − p], zero outside the image, `stored_columns` wide.
+    fn space_to_depth(&self, image: &[f32]) -> Vec<f32> {
+        let s = self.stride;
+        let mut x = vec![0f32; self.rows() * self.stored_columns()];
+        for_each_chunk(&mut x, self.stored_columns(), |row, dst| {
+            self.for_each_line(row, |line, pixel, count| {
+                gather(s, &image[pixel..], &mut dst[line..line + count]);
             });
         });
-        cols
+        x
     }
 
-    /// The adjoint of `im2col`: image[n][c][ih][iw] = Σ of every column entry that reads it.
-    fn col2im(&self, cols: &[f32]) -> Vec<f32> {
-        let columns = self.columns();
-        let (s, w, l) = (self.stride, self.width, self.positions());
-        let hw = self.height * w;
+    /// The adjoint of `space_to_depth`: each image pixel takes its one entry of X; pixels no tap
+    /// reads (beyond the last window) get zero.
+    fn depth_to_space(&self, x: &[f32]) -> Vec<f32> {
+        let s = self.stride;
+        let columns = self.stored_columns();
+        let plane = self.height * self.width;
         let mut image = vec![0f32; self.image_len()];
-        // Images are independent, so each one is accumulated by one thread.
-        let single = Geometry { batch: 1, ..*self };
-        for_each_chunk(&mut image, self.channels * hw, |n, plane| {
-            for row in 0..self.rows() {
-                let line = &cols[row * columns + n * l..][..l];
-                single.for_each_line(row, |_, c, ih, oh, ow_lo, count, iw_lo| {
-                    let dst = &mut plane[c * hw + ih * w + iw_lo..];
-                    let src = &line[oh * self.out_w + ow_lo..][..count];
-                    scatter_add(s, dst, src);
+        // One (image, channel) plane per chunk; each reads the s² rows of its channel.
+        let single = Plan {
+            batch: 1,
+            channels: 1,
+            ..*self
+        };
+        for_each_chunk(&mut image, plane, |index, dst| {
+            let (n, c) = (index / self.channels, index % self.channels);
+            for phase in 0..s * s {
+                let src = &x[(c * s * s + phase) * columns + n * self.grid_h * self.grid_w..];
+                single.for_each_line(phase, |line, pixel, count| {
+                    scatter(s, &mut dst[pixel..], &src[line..line + count]);
                 });
             }
         });
         image
     }
+
+    /// (N, C', Hₒ, Wₒ) outputs → (C', columns) on the grid, zero off the outputs.
+    fn onto_grid(&self, y: &[f32], channels: usize) -> Vec<f32> {
+        let (ho, wo, m) = (self.out_h, self.out_w, self.columns());
+        let mut grid = vec![0f32; channels * m];
+        for_each_chunk(&mut grid, m, |o, dst| {
+            for n in 0..self.batch {
+                for i in 0..ho {
+                    let src = &y[((n * channels + o) * ho + i) * wo..][..wo];
+                    dst[(n * self.grid_h + i) * self.grid_w..][..wo].copy_from_slice(src);
+                }
+            }
+        });
+        grid
+    }
+
+    /// (C', ≥ columns) grid with row stride `stride` → (N, C', Hₒ, Wₒ), plus `bias[c']`.
+    fn off_grid(
+        &self,
+        grid: &[f32],
+        stride: usize,
+        channels: usize,
+        bias: Option<&[f32]>,
+    ) -> Vec<f32> {
+        let (ho, wo) = (self.out_h, self.out_w);
+        let mut y = vec![0f32; self.batch * channels * ho * wo];
+        for_each_chunk(&mut y, ho * wo, |index, dst| {
+            let (n, o) = (index / channels, index % channels);
+            let add = bias.map_or(0.0, |b| b[o]);
+            for i in 0..ho {
+                let src = &grid[o * stride + (n * self.grid_h + i) * self.grid_w..][..wo];
+                for (d, v) in dst[i * wo..][..wo].iter_mut().zip(src) {
+                    *d = v + add;
+                }
+            }
+        });
+        y
+    }
+
+    /// Index in the packed weights of w[o][c][ki][kj], for one (o, c): `k²` entries in w's
+    /// order (row-major over ki, kj).
+    fn packed_indices(&self, outputs: usize) -> Vec<usize> {
+        let (s, q) = (self.stride, self.taps);
+        let rows = self.rows();
+        let mut indices = Vec::with_capacity(q * q * s * s);
+        for ki in 0..s * q {
+            for kj in 0..s * q {
+                let ((a, r), (b, t)) = ((ki / s, ki % s), (kj / s, kj % s));
+                indices.push((a * q + b) * outputs * rows + r * s + t);
+            }
+        }
+        indices
+    }
+
+    /// w (O, C, k, k) → q² matrices W_ab (O × C·s²), tap-major:
+    /// W_ab[o][(c·s + r)·s + t] = w[o][c][a·s + r][b·s + t].
+    fn pack_weight(&self, w: &[f32], outputs: usize) -> Vec<f32> {
+        let (rows, s2) = (self.rows(), self.stride * self.stride);
+        let indices = self.packed_indices(outputs);
+        let kk = indices.len();
+        let mut packed = vec![0f32; kk * outputs * rows / s2];
+        for (oc, block) in w.chunks_exact(kk).enumerate() {
+            let base = (oc / self.channels) * rows + (oc % self.channels) * s2;
+            for (&index, &v) in indices.iter().zip(block) {
+                packed[base + index] = v;
+            }
+        }
+        packed
+    }
+
+    /// The inverse of `pack_weight`.
+    fn unpack_weight(&self, packed: &[f32], outputs: usize) -> Vec<f32> {
+        let (rows, s2) = (self.rows(), self.stride * self.stride);
+        let indices = self.packed_indices(outputs);
+        let kk = indices.len();
+        let mut w = vec![0f32; outputs * self.channels * kk];
+        for (oc, block) in w.chunks_exact_mut(kk).enumerate() {
+            let base = (oc / self.channels) * rows + (oc % self.channels) * s2;
+            for (&index, v) in indices.iter().zip(block) {
+                *v = packed[base + index];
+            }
+        }
+        w
+    }
+
+    /// (tap index a·q + b, column offset) of every kernel tap.
+    fn tap_offsets(&self) -> impl Iterator<Item = (usize, usize)> {
+        let plan = *self;
+        let q = plan.taps;
+        (0..q * q).map(move |i| (i, plan.offset(i / q, i % q)))
+    }
+
+    /// Y (O × columns) = Σ_ab W_ab · X[:, c + offset_ab] for every grid column c.
+    fn forward(&self, packed: &[f32], x: &[f32], outputs: usize) -> Result<Vec<f32>> {
+        let (rows, m, stored) = (self.rows(), self.columns(), self.stored_columns());
+        let taps: Vec<_> = self
+            .tap_offsets()
+            .map(|(tap, offset)| (View::rows(&packed[tap * outputs * rows..], rows), offset))
+            .collect();
+        tap_sum(outputs, m, rows, &taps, x, stored)
+    }
+
+    /// dX (C·s² × stored) = Σ_ab W_abᵀ · dY[:, c − offset_ab] (zero before the first column):
+    /// the adjoint of `forward` in X, written column by column so tiles never overlap.
+    fn input_grad(&self, packed: &[f32], dy: &[f32], outputs: usize) -> Result<Vec<f32>> {
+        let (rows, m, stored) = (self.rows(), self.columns(), self.stored_columns());
+        let lead = stored - m;
+        // dY with `lead` zero columns in front, so column c − offset reads lead + c − offset.
+        let mut padded = vec![0f32; outputs * stored];
+        for (dst, src) in padded.chunks_mut(stored).zip(dy.chunks(m)) {
+            dst[lead..].copy_from_slice(src);
+        }
+        let taps: Vec<_> = self
+            .tap_offsets()
+            .map(|(tap, offset)| {
+                let w = View::rows(&packed[tap * outputs * rows..], rows).t();
+                (w, lead - offset)
+            })
+            .collect();
+        // The last `lead` columns of dX need dY beyond its end: the padded rows cover them
+        // because every tap reads at most `stored − (lead − offset)` columns from its start.
+        let mut tail = padded;
+        tail.extend(std::iter::repeat_n(0.0, lead));
+        tap_sum(rows, stored, outputs, &taps, &tail, stored)
+    }
+
+    /// dW_ab = dY · X[:, offset_ab ..]ᵀ, packed like `pack_weight`; the taps run in parallel.
+    fn weight_grad(&self, dy: &[f32], x: &[f32], outputs: usize) -> Result<Vec<f32>> {
+        let (rows, m, stored) = (self.rows(), self.columns(), self.stored_columns());
+        let mut dw = vec![0f32; self.taps * self.taps * outputs * rows];
+        let offsets: Vec<usize> = self.tap_offsets().map(|(_, offset)| offset).collect();
+        let result = Mutex::new(Ok(()));
+        for_each_chunk(&mut dw, outputs * rows, |tap, dst| {
+            let xt = View {
+                data: &x[offsets[tap]..],
+                rs: stored,
+                cs: 1,
+            }
+            .t();
+            let parallelism = if offsets.len() >= threads() {
+                1
+            } else {
+                threads()
+            };
+            if let Err(e) = gemm_into(
+                dst,
+                rows,
+                false,
+                outputs,
+                rows,
+                m,
+                View::rows(dy, m),
+                xt,
+                parallelism,
+            ) {
+                *lock(&result) = Err(e);
+            }
+        });
+        result.into_inner().unwrap_or(Ok(()))?;
+        Ok(dw)
+    }
 }
 
-/// dst[i] = src[i·s] (im2col reads the image with stride s); strides 1 and 2 are constants so
-/// the loop vectorises.
+/// out (m × n) with out[:, c] = Σ_taps lhs_tap (m × k) · rhs[:, c + start_tap], rhs rows
+/// `rhs_rs` apart. Columns are cut into tiles small enough that a tile of `out` stays in cache
+/// across the taps; tiles run in parallel, each gemm on one thread.
+fn tap_sum(
+    m: usize,
+    n: usize,
+    k: usize,
+    taps: &[(View, usize)],
+    rhs: &[f32],
+    rhs_rs: usize,
+) -> Result<Vec<f32>> {
+    let mut out = vec![0f32; m * n];
+    if m == 0 || n == 0 {
+        return Ok(out);
+    }
+    let tile = (1usize << 16)
+        .div_ceil(m)
+        .next_multiple_of(16)
+        .max(64)
+        .min(n);
+    let tiles = n.div_ceil(tile);
+    let dst = SharedOut(out.as_mut_ptr());
+    let result = Mutex::new(Ok(()));
+    let work = |index: usize| {
+        let (c0, width) = (index * tile, tile.min(n - index * tile));
+        for (tap, &(lhs, start)) in taps.iter().enumerate() {
+            let rhs = View {
+                data: &rhs[(start + c0).min(rhs.len())..],
+                rs: rhs_rs,
+                cs: 1,
+            };
+            // SAFETY: tile `index` writes only columns c0..c0 + width of every row of `out`
+            // (m × n, row stride n), which no other tile touches, and `out` outlives the loop.
+            let r = unsafe { gemm_raw(dst.at(c0), n, m * n - c0, tap > 0, m, width, k, lhs, rhs) };
+            if let Err(e) = r {
+                *lock(&result) = Err(e);
+                return;
+            }
+        }
+    };
+    #[cfg(not(target_arch = "wasm32"))]
+    if threads() > 1 && tiles > 1 {
+        use rayon::prelude::*;
+        (0..tiles).into_par_iter().for_each(work);
+    } else {
+        (0..tiles).for_each(work);
+    }
+    #[cfg(target_arch = "wasm32")]
+    (0..tiles).for_each(work);
+    result.into_inner().unwrap_or(Ok(()))?;
+    Ok(out)
+}
+
+/// A pointer into an output buffer that tiles write disjoint columns of.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+
+// SAFETY: only used by `tap_sum`, whose tiles write disjoint element sets.
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
+
+impl SharedOut {
+    fn at(self, offset: usize) -> *mut f32 {
+        self.0.wrapping_add(offset)
+    }
+}
+
+/// dst[i] = src[i·s]; strides 1 and 2 are constants so the loop vectorises.
 fn gather(s: usize, src: &[f32], dst: &mut [f32]) {
     fn by<const S: usize>(src: &[f32], dst: &mut [f32]) {
         for (d, chunk) in dst.iter_mut().zip(src.chunks(S)) {
@@ -174,11 +427,11 @@ fn gather(s: usize, src: &[f32], dst: &mut [f32]) {
     }
 }
 
-/// dst[i·s] += src[i] (col2im writes the image with stride s).
-fn scatter_add(s: usize, dst: &mut [f32], src: &[f32]) {
+/// dst[i·s] = src[i].
+fn scatter(s: usize, dst: &mut [f32], src: &[f32]) {
     fn by<const S: usize>(dst: &mut [f32], src: &[f32]) {
         for (chunk, v) in dst.chunks_mut(S).zip(src) {
-            chunk[0] += v;
+            chunk[0] = *v;
         }
     }
     match s {
@@ -188,7 +441,7 @@ fn scatter_add(s: usize, dst: &mut [f32], src: &[f32]) {
             .iter_mut()
             .step_by(s)
             .zip(src)
-            .for_each(|(d, v)| *d += v),
+            .for_each(|(d, v)| *d = *v),
     }
 }
 
@@ -255,80 +508,112 @@ impl<'a> View<'a> {
     }
 }
 
-/// dst (m × n, row-major) = lhs (m × k) · rhs (k × n).
-fn gemm(m: usize, n: usize, k: usize, lhs: View, rhs: View) -> Result<Vec<f32>> {
-    if !lhs.covers(m, k) || !rhs.covers(k, n) {
+/// dst (m × n, row stride `dst_rs`) = lhs (m × k) · rhs (k × n), or += when `accumulate`, on
+/// `threads` threads.
+#[allow(clippy::too_many_arguments)]
+fn gemm_into(
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    m: usize,
+    n: usize,
+    k: usize,
+    lhs: View,
+    rhs: View,
+    threads: usize,
+) -> Result<()> {
+    // SAFETY: dst is an exclusive slice of dst.len() elements.
+    unsafe {
+        gemm_threads(
+            dst.as_mut_ptr(),
+            dst_rs,
+            dst.len(),
+            accumulate,
+            m,
+            n,
+            k,
+            lhs,
+            rhs,
+            threads,
+        )
+    }
+}
+
+/// `gemm_into` on one thread through a raw destination of `dst_len` elements.
+///
+/// # Safety
+/// `dst` must be valid for writes of `dst_len` elements that nothing else reads or writes
+/// during the call.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_raw(
+    dst: *mut f32,
+    dst_rs: usize,
+    dst_len: usize,
+    accumulate: bool,
+    m: usize,
+    n: usize,
+    k: usize,
+    lhs: View,
+    rhs: View,
+) -> Result<()> {
+    gemm_threads(dst, dst_rs, dst_len, accumulate, m, n, k, lhs, rhs, 1)
+}
+
+/// # Safety
+/// As `gemm_raw`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_threads(
+    dst: *mut f32,
+    dst_rs: usize,
+    dst_len: usize,
+    accumulate: bool,
+    m: usize,
+    n: usize,
+    k: usize,
+    lhs: View,
+    rhs: View,
+    threads: usize,
+) -> Result<()> {
+    let dst_covers = m == 0 || n == 0 || (m - 1) * dst_rs + n <= dst_len;
+    if !lhs.covers(m, k) || !rhs.covers(k, n) || !dst_covers || n > dst_rs {
         return fail(format!(
             "conv: gemm operands do not cover {m}×{k} · {k}×{n}"
         ));
     }
     if m == 0 || n == 0 || k == 0 {
-        return Ok(vec![0f32; m * n]);
+        return Ok(());
     }
-    let mut dst = Vec::<f32>::with_capacity(m * n);
-    let threads = threads();
     let parallelism = if threads > 1 {
         gemm::Parallelism::Rayon(threads)
     } else {
         gemm::Parallelism::None
     };
-    // SAFETY: `covers` checked that every index gemm reads lies inside lhs and rhs; dst has
-    // capacity m × n, and gemm with read_dst = false and k > 0 writes each of its m × n entries
-    // (row stride n, column stride 1) without reading them, so the length can then be set.
+    // SAFETY: the checks above keep every index gemm reads inside lhs and rhs and every index
+    // it writes, (m − 1)·dst_rs + n − 1 at most, inside the caller's dst_len elements.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst,
             1,
-            n as isize,
-            false,
+            dst_rs as isize,
+            accumulate,
             lhs.data.as_ptr(),
             lhs.cs as isize,
             lhs.rs as isize,
             rhs.data.as_ptr(),
             rhs.cs as isize,
             rhs.rs as isize,
-            0.0,
+            if accumulate { 1.0 } else { 0.0 },
             1.0,
             false,
             false,
             false,
             parallelism,
         );
-        dst.set_len(m * n);
     }
-    Ok(dst)
-}
-
-/// (N, C, L) → (C, N·L), and the per-channel sum of the input.
-fn channel_major(data: &[f32], n: usize, c: usize, l: usize) -> (Vec<f32>, Vec<f32>) {
-    let mut out = vec![0f32; data.len()];
-    let mut sums = vec![0f32; c];
-    for b in 0..n {
-        for ch in 0..c {
-            let src = &data[(b * c + ch) * l..][..l];
-            out[ch * n * l + b * l..][..l].copy_from_slice(src);
-            sums[ch] += src.iter().sum::<f32>();
-        }
-    }
-    (out, sums)
-}
-
-/// (C, N·L) → (N, C, L), adding `bias[c]` to every element of channel c.
-fn batch_major(data: &[f32], n: usize, c: usize, l: usize, bias: Option<&[f32]>) -> Vec<f32> {
-    let mut out = vec![0f32; data.len()];
-    for b in 0..n {
-        for ch in 0..c {
-            let add = bias.map_or(0.0, |bias| bias[ch]);
-            let src = &data[ch * n * l + b * l..][..l];
-            for (d, s) in out[(b * c + ch) * l..][..l].iter_mut().zip(src) {
-                *d = s + add;
-            }
-        }
-    }
-    out
+    Ok(())
 }
 
 pub(crate) fn cpu_slice<'a>(
@@ -393,11 +678,71 @@ fn needs_grad(t: &Tensor) -> bool {
     t.track_op()
 }
 
+/// Per-channel sums of an (N, C, L) tensor.
+fn channel_sums(data: &[f32], channels: usize, plane: usize) -> Vec<f32> {
+    let mut sums = vec![0f32; channels];
+    for (i, p) in data.chunks(plane).enumerate() {
+        sums[i % channels] += p.iter().sum::<f32>();
+    }
+    sums
+}
+
+/// SiLU after the bias, fused into the op: `apply` keeps the pre-activation for `grad`.
+#[derive(Default)]
+struct FusedSilu {
+    enabled: bool,
+    pre: Mutex<Option<Vec<f32>>>,
+}
+
+impl FusedSilu {
+    fn new(enabled: bool) -> Self {
+        Self {
+            enabled,
+            pre: Mutex::default(),
+        }
+    }
+
+    fn apply(&self, y: &mut [f32]) {
+        if !self.enabled {
+            return;
+        }
+        *lock(&self.pre) = Some(y.to_vec());
+        for_each_chunk(y, 1 << 14, |_, chunk| {
+            chunk
+                .iter_mut()
+                .for_each(|v| *v = crate::nn::silu_value(*v));
+        });
+    }
+
+    /// The gradient before the activation, from the gradient after it.
+    fn grad(&self, g: &[f32]) -> Result<Option<Vec<f32>>> {
+        if !self.enabled {
+            return Ok(None);
+        }
+        let pre = match lock(&self.pre).take() {
+            Some(pre) => pre,
+            None => return fail("conv: SiLU pre-activation missing (backward ran twice?)".into()),
+        };
+        let mut out = vec![0f32; g.len()];
+        const CHUNK: usize = 1 << 14;
+        for_each_chunk(&mut out, CHUNK, |i, chunk| {
+            let (pre, g) = (&pre[i * CHUNK..], &g[i * CHUNK..]);
+            for ((d, &p), &g) in chunk.iter_mut().zip(pre).zip(g) {
+                *d = g * crate::nn::silu_derivative(p);
+            }
+        });
+        Ok(Some(out))
+    }
+}
+
 struct Conv2d {
     stride: usize,
     pad: usize,
-    /// The forward's column matrix, kept for the weight gradient (freed with the graph).
-    cols: Mutex<Option<Vec<f32>>>,
+    silu: FusedSilu,
+    /// The forward's packed weight, reused by the input gradient.
+    packed: Mutex<Option<Vec<f32>>>,
+    /// The forward's space-to-depth input, kept for the weight gradient (freed with the graph).
+    blocks: Mutex<Option<Vec<f32>>>,
 }
 
 impl CustomOp3 for Conv2d {
@@ -416,25 +761,22 @@ impl CustomOp3 for Conv2d {
     ) -> Result<(CpuStorage, Shape)> {
         let dims = dims4(xl, "input")?;
         let (outputs, k) = check_weight(dims4(wl, "weight")?, bl.dims(), dims.1, false)?;
-        let g = Geometry::new(dims, k, self.stride, self.pad)?;
+        let plan = Plan::new(dims, k, self.stride, self.pad)?;
         let (x, w, b) = (
             cpu_slice(xs, xl, "input")?,
             cpu_slice(ws, wl, "weight")?,
             cpu_slice(bs, bl, "bias")?,
         );
-        let cols = g.im2col(x);
-        let y = gemm(
-            outputs,
-            g.columns(),
-            g.rows(),
-            View::rows(w, g.rows()),
-            View::rows(&cols, g.columns()),
-        )?;
-        *lock(&self.cols) = Some(cols);
-        let y = batch_major(&y, g.batch, outputs, g.positions(), Some(b));
+        let blocks = plan.space_to_depth(x);
+        let packed = plan.pack_weight(w, outputs);
+        let grid = plan.forward(&packed, &blocks, outputs)?;
+        *lock(&self.blocks) = Some(blocks);
+        *lock(&self.packed) = Some(packed);
+        let mut y = plan.off_grid(&grid, plan.columns(), outputs, Some(b));
+        self.silu.apply(&mut y);
         Ok((
             CpuStorage::F32(y),
-            Shape::from((g.batch, outputs, g.out_h, g.out_w)),
+            Shape::from((plan.batch, outputs, plan.out_h, plan.out_w)),
         ))
     }
 
@@ -448,34 +790,27 @@ impl CustomOp3 for Conv2d {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let dims = x.dims4()?;
         let (outputs, _, k, _) = w.dims4()?;
-        let g = Geometry::new(dims, k, self.stride, self.pad)?;
+        let plan = Plan::new(dims, k, self.stride, self.pad)?;
         let device = x.device();
-        let (dy, db) = with_data(grad, "gradient", |d| {
-            Ok(channel_major(d, g.batch, outputs, g.positions()))
+        let (dy, db) = with_data(grad, "gradient", |g| {
+            let pre = self.silu.grad(g)?;
+            let g = pre.as_deref().unwrap_or(g);
+            let plane = plan.out_h * plan.out_w;
+            Ok((plan.onto_grid(g, outputs), channel_sums(g, outputs, plane)))
         })?;
-        let cols = match lock(&self.cols).take() {
-            Some(cols) => cols,
-            None => with_data(x, "input", |x| Ok(g.im2col(x)))?,
+        let blocks = match lock(&self.blocks).take() {
+            Some(blocks) => blocks,
+            None => with_data(x, "input", |x| Ok(plan.space_to_depth(x)))?,
         };
-        let dw = gemm(
-            outputs,
-            g.rows(),
-            g.columns(),
-            View::rows(&dy, g.columns()),
-            View::rows(&cols, g.columns()).t(),
-        )?;
-        drop(cols);
+        let dw = plan.unpack_weight(&plan.weight_grad(&dy, &blocks, outputs)?, outputs);
+        drop(blocks);
         let dx = if needs_grad(x) {
-            let dcols = with_data(w, "weight", |w| {
-                gemm(
-                    g.rows(),
-                    g.columns(),
-                    outputs,
-                    View::rows(w, g.rows()).t(),
-                    View::rows(&dy, g.columns()),
-                )
-            })?;
-            Some(Tensor::from_vec(g.col2im(&dcols), dims, device)?)
+            let packed = match lock(&self.packed).take() {
+                Some(packed) => packed,
+                None => with_data(w, "weight", |w| Ok(plan.pack_weight(w, outputs)))?,
+            };
+            let dx = plan.depth_to_space(&plan.input_grad(&packed, &dy, outputs)?);
+            Some(Tensor::from_vec(dx, dims, device)?)
         } else {
             None
         };
@@ -490,18 +825,16 @@ impl CustomOp3 for Conv2d {
 struct ConvTranspose2d {
     stride: usize,
     pad: usize,
-    /// The forward's channel-major input, kept for the weight gradient.
-    input: Mutex<Option<Vec<f32>>>,
+    silu: FusedSilu,
+    /// The forward's packed weight, reused by the input gradient.
+    packed: Mutex<Option<Vec<f32>>>,
+    /// The forward's input on the grid, kept for the weight gradient.
+    grid: Mutex<Option<Vec<f32>>>,
 }
 
 impl ConvTranspose2d {
-    /// The geometry of the (large) output image for an input of `dims` and `outputs` channels.
-    fn geometry(
-        &self,
-        dims: (usize, usize, usize, usize),
-        outputs: usize,
-        k: usize,
-    ) -> Result<Geometry> {
+    /// The plan of the (large) output image for an input of `dims` and `outputs` channels.
+    fn plan(&self, dims: (usize, usize, usize, usize), outputs: usize, k: usize) -> Result<Plan> {
         let (n, _c, h, w) = dims;
         let side = |len: usize| ((len.max(1) - 1) * self.stride + k).checked_sub(2 * self.pad);
         let (Some(height), Some(width)) = (side(h), side(w)) else {
@@ -510,11 +843,11 @@ impl ConvTranspose2d {
                 self.stride, self.pad
             ));
         };
-        let g = Geometry::new((n, outputs, height, width), k, self.stride, self.pad)?;
-        if (g.out_h, g.out_w) != (h, w) {
+        let plan = Plan::new((n, outputs, height, width), k, self.stride, self.pad)?;
+        if (plan.out_h, plan.out_w) != (h, w) {
             return fail(format!("conv_transpose: {h}×{w} input is not reachable"));
         }
-        Ok(g)
+        Ok(plan)
     }
 }
 
@@ -534,31 +867,30 @@ impl CustomOp3 for ConvTranspose2d {
     ) -> Result<(CpuStorage, Shape)> {
         let dims = dims4(xl, "input")?;
         let (outputs, k) = check_weight(dims4(wl, "weight")?, bl.dims(), dims.1, true)?;
-        let g = self.geometry(dims, outputs, k)?;
+        let plan = self.plan(dims, outputs, k)?;
         let (x, w, b) = (
             cpu_slice(xs, xl, "input")?,
             cpu_slice(ws, wl, "weight")?,
             cpu_slice(bs, bl, "bias")?,
         );
+        // The transposed weight (C_in, C_out, k, k) indexes like a conv weight with
+        // O = C_in outputs over C_out channels.
         let inputs = dims.1;
-        let (x2, _) = channel_major(x, g.batch, inputs, g.positions());
-        let cols = gemm(
-            g.rows(),
-            g.columns(),
-            inputs,
-            View::rows(w, g.rows()).t(),
-            View::rows(&x2, g.columns()),
-        )?;
-        *lock(&self.input) = Some(x2);
-        let mut y = g.col2im(&cols);
-        let plane = g.height * g.width;
-        for (i, chunk) in y.chunks_mut(plane).enumerate() {
+        let grid = plan.onto_grid(x, inputs);
+        let packed = plan.pack_weight(w, inputs);
+        let blocks = plan.input_grad(&packed, &grid, inputs)?;
+        *lock(&self.grid) = Some(grid);
+        *lock(&self.packed) = Some(packed);
+        let mut y = plan.depth_to_space(&blocks);
+        let plane = plan.height * plan.width;
+        for (i, p) in y.chunks_mut(plane).enumerate() {
             let add = b[i % outputs];
-            chunk.iter_mut().for_each(|v| *v += add);
+            p.iter_mut().for_each(|v| *v += add);
         }
+        self.silu.apply(&mut y);
         Ok((
             CpuStorage::F32(y),
-            Shape::from((g.batch, outputs, g.height, g.width)),
+            Shape::from((plan.batch, outputs, plan.height, plan.width)),
         ))
     }
 
@@ -572,39 +904,27 @@ impl CustomOp3 for ConvTranspose2d {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let dims = x.dims4()?;
         let (inputs, outputs, k, _) = w.dims4()?;
-        let g = self.geometry(dims, outputs, k)?;
+        let plan = self.plan(dims, outputs, k)?;
         let device = x.device();
-        let (dcols, db) = with_data(grad, "gradient", |d| {
-            let mut db = vec![0f32; outputs];
-            for (i, plane) in d.chunks(g.height * g.width).enumerate() {
-                db[i % outputs] += plane.iter().sum::<f32>();
-            }
-            Ok((g.im2col(d), db))
+        let (blocks, db) = with_data(grad, "gradient", |g| {
+            let pre = self.silu.grad(g)?;
+            let g = pre.as_deref().unwrap_or(g);
+            let plane = plan.height * plan.width;
+            Ok((plan.space_to_depth(g), channel_sums(g, outputs, plane)))
         })?;
-        let x2 = match lock(&self.input).take() {
-            Some(x2) => x2,
-            None => with_data(x, "input", |x| {
-                Ok(channel_major(x, g.batch, inputs, g.positions()).0)
-            })?,
+        let grid = match lock(&self.grid).take() {
+            Some(grid) => grid,
+            None => with_data(x, "input", |x| Ok(plan.onto_grid(x, inputs)))?,
         };
-        let dw = gemm(
-            inputs,
-            g.rows(),
-            g.columns(),
-            View::rows(&x2, g.columns()),
-            View::rows(&dcols, g.columns()).t(),
-        )?;
+        let dw = plan.unpack_weight(&plan.weight_grad(&grid, &blocks, inputs)?, inputs);
+        drop(grid);
         let dx = if needs_grad(x) {
-            let dx2 = with_data(w, "weight", |w| {
-                gemm(
-                    inputs,
-                    g.columns(),
-                    g.rows(),
-                    View::rows(w, g.rows()),
-                    View::rows(&dcols, g.columns()),
-                )
-            })?;
-            let dx = batch_major(&dx2, g.batch, inputs, g.positions(), None);
+            let packed = match lock(&self.packed).take() {
+                Some(packed) => packed,
+                None => with_data(w, "weight", |w| Ok(plan.pack_weight(w, inputs)))?,
+            };
+            let dx_grid = plan.forward(&packed, &blocks, inputs)?;
+            let dx = plan.off_grid(&dx_grid, plan.columns(), inputs, None);
             Some(Tensor::from_vec(dx, dims, device)?)
         } else {
             None
@@ -617,8 +937,138 @@ impl CustomOp3 for ConvTranspose2d {
     }
 }
 
-/// conv2d(x, weight) + bias through im2col and gemm (same numbers as candle's `conv2d` with
-/// dilation 1 and one group, followed by a per-channel bias).
+/// y = x·Wᵀ + b for x (rows, in), W (out, in), b (out) as one op: one gemm forward, two
+/// backward, and no transposed-weight node whose gradient candle would accumulate separately.
+struct LinearOp;
+
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        "gemm-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (&[rows, inputs], &[outputs, w_in], &[b_len]) = (xl.dims(), wl.dims(), bl.dims())
+        else {
+            return fail(format!(
+                "linear: input {:?}, weight {:?}, bias {:?} (expected 2, 2 and 1 dimensions)",
+                xl.dims(),
+                wl.dims(),
+                bl.dims()
+            ));
+        };
+        if w_in != inputs || b_len != outputs {
+            return fail(format!(
+                "linear: input {:?}, weight {:?}, bias {:?} do not match",
+                xl.dims(),
+                wl.dims(),
+                bl.dims()
+            ));
+        }
+        let (x, w, b) = (
+            cpu_slice(xs, xl, "input")?,
+            cpu_slice(ws, wl, "weight")?,
+            cpu_slice(bs, bl, "bias")?,
+        );
+        let mut y: Vec<f32> = (0..rows).flat_map(|_| b.iter().copied()).collect();
+        let wt = View::rows(w, inputs).t();
+        gemm_into(
+            &mut y,
+            outputs,
+            true,
+            rows,
+            outputs,
+            inputs,
+            View::rows(x, inputs),
+            wt,
+            threads(),
+        )?;
+        Ok((CpuStorage::F32(y), Shape::from((rows, outputs))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (rows, inputs) = x.dims2()?;
+        let outputs = w.dim(0)?;
+        let device = x.device();
+        with_data(grad, "gradient", |g| {
+            let gv = View::rows(g, outputs);
+            let mut db = vec![0f32; outputs];
+            for row in g.chunks(outputs) {
+                db.iter_mut().zip(row).for_each(|(d, v)| *d += v);
+            }
+            let mut dw = vec![0f32; outputs * inputs];
+            with_data(x, "input", |x| {
+                let xv = View::rows(x, inputs);
+                gemm_into(
+                    &mut dw,
+                    inputs,
+                    false,
+                    outputs,
+                    inputs,
+                    rows,
+                    gv.t(),
+                    xv,
+                    threads(),
+                )
+            })?;
+            let dx = if needs_grad(x) {
+                let mut dx = vec![0f32; rows * inputs];
+                with_data(w, "weight", |w| {
+                    let wv = View::rows(w, inputs);
+                    gemm_into(
+                        &mut dx,
+                        inputs,
+                        false,
+                        rows,
+                        inputs,
+                        outputs,
+                        gv,
+                        wv,
+                        threads(),
+                    )
+                })?;
+                Some(Tensor::from_vec(dx, (rows, inputs), device)?)
+            } else {
+                None
+            };
+            Ok((
+                dx,
+                Some(Tensor::from_vec(dw, (outputs, inputs), device)?),
+                Some(Tensor::from_vec(db, outputs, device)?),
+            ))
+        })
+    }
+}
+
+/// x·Wᵀ + b for x (rows, in) through gemm (candle's `x.matmul(&w.t())` plus a broadcast bias).
+pub fn linear(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op3(&weight.contiguous()?, &bias.contiguous()?, LinearOp)
+}
+
+/// What follows the bias inside a fused conv op.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Post {
+    Linear,
+    Silu,
+}
+
+/// conv2d(x, weight) + bias through gemm (same numbers as candle's `conv2d` with dilation 1
+/// and one group, followed by a per-channel bias). The kernel must be a multiple of the stride.
 pub fn conv2d(
     x: &Tensor,
     weight: &Tensor,
@@ -626,19 +1076,33 @@ pub fn conv2d(
     stride: usize,
     pad: usize,
 ) -> Result<Tensor> {
+    conv2d_post(x, weight, bias, stride, pad, Post::Linear)
+}
+
+/// `conv2d` followed by `post` in the same op (one graph node instead of two).
+pub fn conv2d_post(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    stride: usize,
+    pad: usize,
+    post: Post,
+) -> Result<Tensor> {
     x.contiguous()?.apply_op3(
         &weight.contiguous()?,
         &bias.contiguous()?,
         Conv2d {
             stride,
             pad,
-            cols: Mutex::default(),
+            silu: FusedSilu::new(post == Post::Silu),
+            blocks: Mutex::default(),
+            packed: Mutex::default(),
         },
     )
 }
 
-/// conv_transpose2d(x, weight) + bias through gemm and col2im (candle's `conv_transpose2d`
-/// with output padding 0 and dilation 1, followed by a per-channel bias).
+/// conv_transpose2d(x, weight) + bias through gemm (candle's `conv_transpose2d` with output
+/// padding 0 and dilation 1, followed by a per-channel bias).
 pub fn conv_transpose2d(
     x: &Tensor,
     weight: &Tensor,
@@ -646,13 +1110,27 @@ pub fn conv_transpose2d(
     stride: usize,
     pad: usize,
 ) -> Result<Tensor> {
+    conv_transpose2d_post(x, weight, bias, stride, pad, Post::Linear)
+}
+
+/// `conv_transpose2d` followed by `post` in the same op.
+pub fn conv_transpose2d_post(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    stride: usize,
+    pad: usize,
+    post: Post,
+) -> Result<Tensor> {
     x.contiguous()?.apply_op3(
         &weight.contiguous()?,
         &bias.contiguous()?,
         ConvTranspose2d {
             stride,
             pad,
-            input: Mutex::default(),
+            silu: FusedSilu::new(post == Post::Silu),
+            grid: Mutex::default(),
+            packed: Mutex::default(),
         },
     )
 }

@@ -29,6 +29,7 @@ struct Store {
     vars: BTreeMap<String, Var>,
     source: Option<HashMap<String, Tensor>>,
     rng: ChaCha8Rng,
+    kernels: Kernels,
 }
 
 /// Creates (seeded) or loads (from a safetensors map) named parameters. Names follow the
@@ -57,6 +58,7 @@ impl Params {
                 vars: BTreeMap::new(),
                 source,
                 rng: ChaCha8Rng::seed_from_u64(seed),
+                kernels: Kernels::default(),
             })),
             prefix: String::new(),
             device: device.clone(),
@@ -79,6 +81,17 @@ impl Params {
 
     pub fn device(&self) -> &Device {
         &self.device
+    }
+
+    /// The kernels that modules built from this store (and its `pp` views) compute with.
+    pub fn kernels(&self) -> Kernels {
+        self.store.borrow().kernels
+    }
+
+    /// Chooses the kernels of the modules built after this call (a speed setting: the numbers
+    /// are the same).
+    pub fn set_kernels(&self, kernels: Kernels) {
+        self.store.borrow_mut().kernels = kernels;
     }
 
     /// The parameter `name` of `shape`.
@@ -163,6 +176,7 @@ pub fn weight_named<'a>(tensors: &'a HashMap<String, Tensor>, name: &str) -> Res
 pub struct Linear {
     weight: Tensor,
     bias: Tensor,
+    kernels: Kernels,
 }
 
 impl Linear {
@@ -186,6 +200,7 @@ impl Linear {
         Ok(Self {
             weight: p.get(&[outputs, inputs], "weight", weight)?,
             bias: p.get(&[outputs], "bias", bias)?,
+            kernels: p.kernels(),
         })
     }
 
@@ -199,10 +214,11 @@ impl Linear {
         let dims = x.dims().to_vec();
         let inputs = dims[dims.len() - 1];
         let rows = x.elem_count() / inputs;
-        let y = x
-            .reshape((rows, inputs))?
-            .matmul(&self.weight.t()?)?
-            .broadcast_add(&self.bias)?;
+        let x = x.reshape((rows, inputs))?;
+        let y = match self.kernels {
+            Kernels::Fast => conv::linear(&x, &self.weight, &self.bias)?,
+            Kernels::Candle => x.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?,
+        };
         let mut out = dims;
         let last = out.len() - 1;
         out[last] = self.weight.dim(0)?;
@@ -298,6 +314,16 @@ pub fn silu(x: &Tensor) -> Result<Tensor> {
 
 struct Silu;
 
+pub(crate) fn silu_value(x: f32) -> f32 {
+    x / (1.0 + (-x).exp())
+}
+
+/// d/dx x·σ(x) = σ(x)·(1 + x·(1 − σ(x))).
+pub(crate) fn silu_derivative(x: f32) -> f32 {
+    let s = 1.0 / (1.0 + (-x).exp());
+    s * (1.0 + x * (1.0 - s))
+}
+
 /// Elements per parallel chunk of an element-wise op.
 const CHUNK: usize = 1 << 14;
 
@@ -315,22 +341,20 @@ impl candle_core::CustomOp1 for Silu {
         let mut out = vec![0f32; data.len()];
         conv::for_each_chunk(&mut out, CHUNK, |i, chunk| {
             for (y, &x) in chunk.iter_mut().zip(&data[i * CHUNK..]) {
-                *y = x / (1.0 + (-x).exp());
+                *y = silu_value(x);
             }
         });
         Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        // d/dx x·σ(x) = σ(x)·(1 + x·(1 − σ(x))).
         let dx = conv::with_data(arg, "silu input", |x| {
             conv::with_data(grad, "silu gradient", |g| {
                 let mut out = vec![0f32; x.len()];
                 conv::for_each_chunk(&mut out, CHUNK, |i, chunk| {
                     let (x, g) = (&x[i * CHUNK..], &g[i * CHUNK..]);
                     for ((d, &x), &g) in chunk.iter_mut().zip(x).zip(g) {
-                        let s = 1.0 / (1.0 + (-x).exp());
-                        *d = g * s * (1.0 + x * (1.0 - s));
+                        *d = g * silu_derivative(x);
                     }
                 });
                 Ok(out)

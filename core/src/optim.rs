@@ -170,10 +170,10 @@ impl InplaceOp2 for AdamUpdate {
                 *p -= lr * (*m * m_hat) / ((*v * v_hat).sqrt() + eps);
             }
         };
-        const CHUNK: usize = 1 << 16;
         #[cfg(not(target_arch = "wasm32"))]
-        if theta.len() > CHUNK && crate::conv::threads() > 1 {
+        if theta.len() > 1 << 16 && crate::conv::threads() > 1 {
             use rayon::prelude::*;
+            const CHUNK: usize = 1 << 16;
             theta
                 .par_chunks_mut(CHUNK)
                 .zip(m.par_chunks_mut(CHUNK))

@@ -262,3 +262,125 @@ fn constant_input_gets_no_gradient_and_bad_shapes_are_errors() {
         .to_string();
     assert!(err.contains("do not fit"), "{err}");
 }
+
+/// With kernel 2, stride 2 and no padding on a 7 × 7 image, the last row and column are never
+/// read: their gradient is zero, and every other pixel's gradient of Σy is Σ_o w[o][c][h%2][w%2].
+#[test]
+fn pixels_no_window_reads_get_zero_gradient() {
+    let x = Var::from_tensor(&random(&[2, 3, 7, 7], 31)).unwrap();
+    let w = random(&[4, 3, 2, 2], 32);
+    let b = random(&[4], 33);
+    let y = conv::conv2d(x.as_tensor(), &w, &b, 2, 0).unwrap();
+    assert_eq!(y.dims(), [2, 4, 3, 3]);
+    let reference = candle_conv(
+        x.as_tensor(),
+        &w,
+        &b,
+        &Case {
+            input: [2, 3, 7, 7],
+            outputs: 4,
+            kernel: 2,
+            stride: 2,
+            pad: 0,
+        },
+    );
+    assert!(rel_diff(&y, &reference) < 1e-5);
+    let g = y.sum_all().unwrap().backward().unwrap();
+    let dx: Vec<f32> = g
+        .get(x.as_tensor())
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let w: Vec<f32> = w.flatten_all().unwrap().to_vec1().unwrap();
+    for n in 0..2 {
+        for c in 0..3 {
+            for h in 0..7 {
+                for col in 0..7 {
+                    let expected = if h == 6 || col == 6 {
+                        0.0
+                    } else {
+                        (0..4)
+                            .map(|o| w[((o * 3 + c) * 2 + h % 2) * 2 + col % 2])
+                            .sum::<f32>()
+                    };
+                    let got = dx[((n * 3 + c) * 7 + h) * 7 + col];
+                    assert!(
+                        (got - expected).abs() < 1e-5,
+                        "pixel {n} {c} {h} {col}: {got} vs {expected}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn linear_matches_candle_forward_and_backward() {
+    for (rows, inputs, outputs) in [(5, 7, 3), (64, 96, 40), (1, 1, 1)] {
+        let x = Var::from_tensor(&random(&[rows, inputs], 41)).unwrap();
+        let w = Var::from_tensor(&random(&[outputs, inputs], 42)).unwrap();
+        let b = Var::from_tensor(&random(&[outputs], 43)).unwrap();
+        let candle = |x: &Tensor, w: &Tensor, b: &Tensor| {
+            x.matmul(&w.t().unwrap()).unwrap().broadcast_add(b).unwrap()
+        };
+        let (y, g) = grads(|x, w, b| conv::linear(x, w, b).unwrap(), &x, &w, &b, 44);
+        let (y_ref, g_ref) = grads(candle, &x, &w, &b, 44);
+        assert!(
+            rel_diff(&y, &y_ref) < 1e-5,
+            "{rows}×{inputs}→{outputs}: forward"
+        );
+        for (name, (a, r)) in ["input", "weight", "bias"].iter().zip(g.iter().zip(&g_ref)) {
+            assert!(
+                rel_diff(a, r) < 1e-4,
+                "{rows}×{inputs}→{outputs}: {name} gradient {}",
+                rel_diff(a, r)
+            );
+        }
+    }
+    let x = random(&[2, 3], 1);
+    assert!(conv::linear(&x, &random(&[4, 5], 2), &random(&[4], 3)).is_err());
+}
+
+/// The fused Adam takes the same steps as candle_nn's AdamW with weight decay off.
+#[test]
+fn fused_adam_matches_candle_adamw() {
+    use candle_nn::Optimizer;
+    use dynadreamer_core::optim::Adam;
+    let start = random(&[300], 51);
+    let (a, b) = (
+        Var::from_tensor(&start).unwrap(),
+        Var::from_tensor(&start).unwrap(),
+    );
+    let mut fused = Adam::new([a.clone()], 1e-2).unwrap();
+    let mut reference = candle_nn::AdamW::new(
+        vec![b.clone()],
+        candle_nn::ParamsAdamW {
+            lr: 1e-2,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let target = random(&[300], 52);
+    for step in 0..20 {
+        let loss = |v: &Var| {
+            (v.as_tensor() - &target)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+        };
+        fused.backward_step(&loss(&a)).unwrap();
+        reference.backward_step(&loss(&b)).unwrap();
+        let d = rel_diff(a.as_tensor(), b.as_tensor());
+        assert!(d < 1e-5, "step {step}: relative difference {d}");
+    }
+    assert_eq!(fused.state().step, 20);
+    // Moments that do not fit the parameters are refused.
+    let mut wrong = fused.state().clone();
+    wrong.first[0].pop();
+    assert!(fused.load_state(wrong).is_err());
+}

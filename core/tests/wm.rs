@@ -19,7 +19,6 @@ fn config(block: BlockKind) -> TransformerConfig {
         max_len: 16,
         context: 8,
         block,
-        kernels: Default::default(),
     }
 }
 
@@ -324,7 +323,6 @@ fn tokenizer_shapes_at_64_and_128() {
             channels: 4,
             groups: 32,
             classes: 32,
-            kernels: Default::default(),
         };
         let tok = Tokenizer::new(&params, config).unwrap();
         let images = bev_batch(size, 2);
@@ -346,7 +344,6 @@ fn tokenizer_overfits_a_tiny_batch_through_straight_through_samples() {
         channels: 8,
         groups: 32,
         classes: 32,
-        kernels: Default::default(),
     };
     let tok = Tokenizer::new(&params, config).unwrap();
     let images = bev_batch(64, 4);
@@ -513,12 +510,12 @@ fn tokenizer_gemm_and_candle_kernels_give_the_same_loss_and_gradients() {
     let images = bev_batch(64, 3);
     let run = |conv: Kernels| {
         let params = Params::seeded(4, &Device::Cpu);
+        params.set_kernels(conv);
         let config = TokenizerConfig {
             image: 64,
             channels: 8,
             groups: 8,
             classes: 8,
-            kernels: conv,
         };
         let tok = Tokenizer::new(&params, config).unwrap();
         let logits = tok.encode(&images).unwrap();

@@ -7,10 +7,17 @@ pub mod speed_cmd;
 pub mod wm_cmd;
 pub mod world_cmd;
 
-/// Keeps freed training buffers in the process: glibc returns every allocation above its
-/// dynamic mmap threshold to the kernel on free, and the page faults and TLB shootdowns of
-/// re-mapping them cost about 10% of a world-model update on this machine.
-pub fn tune_allocator() {
+/// Process settings for training speed, called first thing by the binary:
+/// - glibc keeps freed training buffers instead of returning every allocation above its
+///   dynamic mmap threshold to the kernel on free (the page faults and TLB shootdowns of
+///   re-mapping them cost about 10% of a world-model update on this machine);
+/// - candle's element-wise thread pool runs on the calling thread only (`CANDLE_NUM_THREADS=1`
+///   unless set): on two cores its spinning workers compete with rayon's gemm workers and made
+///   the gemm conv step vary between 78 and 115 ms; with one, 85-87 ms.
+pub fn tune_runtime() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
     #[cfg(target_env = "gnu")]
     // SAFETY: mallopt only changes allocator thresholds; it is called before any threads start.
     unsafe {

@@ -214,7 +214,7 @@ enum BenchCommand {
 }
 
 fn main() -> Result<()> {
-    dynadreamer_train::tune_allocator();
+    dynadreamer_train::tune_runtime();
     match Cli::parse().command {
         Command::Fleet { json } => {
             if json {

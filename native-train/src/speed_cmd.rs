@@ -7,73 +7,49 @@ use std::time::Instant;
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
-use dynadreamer_core::conv;
-use dynadreamer_core::nn::{silu_with, Init, Kernels, Params};
+use dynadreamer_core::conv::Post;
+use dynadreamer_core::nn::{Kernels, Params};
+use dynadreamer_core::wm::tokenizer::ConvLayer;
 use serde::Serialize;
 
-/// The same stack as the tokenizer: kernel 4, stride 2, padding 1, SiLU between layers.
-struct Stack {
-    weights: Vec<(Tensor, Tensor)>,
-    transposed: bool,
-}
+/// The tokenizer's layers as a stack: SiLU after every layer but the last.
+struct Stack(Vec<ConvLayer>);
 
 impl Stack {
     fn new(p: &Params, widths: &[usize], transposed: bool) -> Result<Self> {
-        let mut weights = Vec::new();
-        for (i, pair) in widths.windows(2).enumerate() {
-            let (from, to) = (pair[0], pair[1]);
-            let shape = if transposed {
-                [from, to, 4, 4]
-            } else {
-                [to, from, 4, 4]
-            };
-            let p = p.pp(&format!("{i}"));
-            weights.push((
-                p.get(&shape, "weight", Init::FanIn(from * 16))?,
-                p.get(&[to], "bias", Init::FanIn(from * 16))?,
-            ));
-        }
-        Ok(Self {
-            weights,
-            transposed,
-        })
+        let layers = widths
+            .windows(2)
+            .enumerate()
+            .map(|(i, pair)| ConvLayer::new(&p.pp(&format!("{i}")), (pair[0], pair[1]), transposed))
+            .collect::<candle_core::Result<_>>()?;
+        Ok(Self(layers))
     }
 
-    fn forward(&self, x: &Tensor, backend: Kernels) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, last: Post) -> Result<Tensor> {
         let mut x = x.clone();
-        for (i, (w, b)) in self.weights.iter().enumerate() {
-            x = match (backend, self.transposed) {
-                (Kernels::Fast, false) => conv::conv2d(&x, w, b, 2, 1)?,
-                (Kernels::Fast, true) => conv::conv_transpose2d(&x, w, b, 2, 1)?,
-                (Kernels::Candle, false) => x.conv2d(w, 1, 2, 1, 1)?,
-                (Kernels::Candle, true) => x.conv_transpose2d(w, 1, 0, 2, 1)?,
+        for (i, layer) in self.0.iter().enumerate() {
+            let post = if i + 1 < self.0.len() {
+                Post::Silu
+            } else {
+                last
             };
-            if backend == Kernels::Candle {
-                x = x.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?)?;
-            }
-            if i + 1 < self.weights.len() {
-                x = silu_with(&x, backend)?;
-            }
+            x = layer.forward(&x, post)?;
         }
         Ok(x)
     }
 
-    /// Forward FLOPs: 2 · k² · C_in · C_out per output pixel of a conv, per input pixel of a
-    /// transposed conv.
-    fn forward_flops(&self, batch: usize, image: usize) -> f64 {
-        let mut flops = 0.0;
-        let mut small = image / 2;
-        let order: Vec<_> = if self.transposed {
-            self.weights.iter().rev().collect()
+    fn forward_flops(&self, batch: usize, image: usize, transposed: bool) -> f64 {
+        let sides: Vec<usize> = (0..self.0.len()).map(|i| image >> i).collect();
+        let sides: Vec<usize> = if transposed {
+            sides.iter().rev().map(|s| s / 2).collect()
         } else {
-            self.weights.iter().collect()
+            sides
         };
-        for (w, _) in order {
-            let d = w.dims();
-            flops += 2.0 * 16.0 * (d[0] * d[1] * small * small * batch) as f64;
-            small /= 2;
-        }
-        flops
+        self.0
+            .iter()
+            .zip(sides)
+            .map(|(layer, side)| layer.forward_flops(batch, side))
+            .sum()
     }
 }
 
@@ -132,48 +108,43 @@ pub fn bench_conv(batch: usize, reps: usize) -> Result<ConvBench> {
     let device = Device::Cpu;
     let image = 64;
     let channels = vec![32, 64, 128, 256];
-    let params = Params::seeded(0, &device);
     let mut enc_widths = vec![3];
     enc_widths.extend(&channels);
-    let encoder = Stack::new(&params.pp("encoder"), &enc_widths, false)?;
     let dec_widths: Vec<usize> = enc_widths.iter().rev().copied().collect();
-    let decoder = Stack::new(&params.pp("decoder"), &dec_widths, true)?;
     let images = Tensor::rand(0f32, 1.0, (batch, 3, image, image), &device)?;
     let top = Tensor::rand(-1f32, 1.0, (batch, 256, 4, 4), &device)?;
-    let enc_flops = 3.0 * encoder.forward_flops(batch, image);
-    let dec_flops = 3.0 * decoder.forward_flops(batch, image);
-
-    let encoder_step = |backend| {
-        median_ms(reps, || {
-            let y = encoder.forward(&images, backend)?;
-            y.sqr()?.mean_all()?.backward()?;
-            Ok(())
-        })
-    };
-    let decoder_step = |backend| {
-        median_ms(reps, || {
-            let y = decoder.forward(&top, backend)?;
-            (y - &images)?.sqr()?.mean_all()?.backward()?;
-            Ok(())
-        })
-    };
-    let both_step = |backend| {
-        median_ms(reps, || {
-            let z = silu_with(&encoder.forward(&images, backend)?, backend)?;
-            let y = decoder.forward(&z, backend)?;
-            (y - &images)?.sqr()?.mean_all()?.backward()?;
-            Ok(())
-        })
-    };
     let timing = |ms: f64, flops: f64| StepTiming {
         ms,
         gflops_per_sec: flops / (ms / 1e3) / 1e9,
     };
-    let run = |backend| -> Result<[StepTiming; 3]> {
+    let run = |kernels: Kernels| -> Result<[StepTiming; 3]> {
+        // The same seed gives both kernel sets the same weights.
+        let params = Params::seeded(0, &device);
+        params.set_kernels(kernels);
+        let encoder = Stack::new(&params.pp("encoder"), &enc_widths, false)?;
+        let decoder = Stack::new(&params.pp("decoder"), &dec_widths, true)?;
+        let enc_flops = 3.0 * encoder.forward_flops(batch, image, false);
+        let dec_flops = 3.0 * decoder.forward_flops(batch, image, true);
+        let encoder_ms = median_ms(reps, || {
+            let y = encoder.forward(&images, Post::Linear)?;
+            y.sqr()?.mean_all()?.backward()?;
+            Ok(())
+        })?;
+        let decoder_ms = median_ms(reps, || {
+            let y = decoder.forward(&top, Post::Linear)?;
+            (y - &images)?.sqr()?.mean_all()?.backward()?;
+            Ok(())
+        })?;
+        let both_ms = median_ms(reps, || {
+            let z = encoder.forward(&images, Post::Silu)?;
+            let y = decoder.forward(&z, Post::Linear)?;
+            (y - &images)?.sqr()?.mean_all()?.backward()?;
+            Ok(())
+        })?;
         Ok([
-            timing(encoder_step(backend)?, enc_flops),
-            timing(decoder_step(backend)?, dec_flops),
-            timing(both_step(backend)?, enc_flops + dec_flops),
+            timing(encoder_ms, enc_flops),
+            timing(decoder_ms, dec_flops),
+            timing(both_ms, enc_flops + dec_flops),
         ])
     };
     let [candle_encoder, candle_decoder, candle_both] = run(Kernels::Candle)?;

@@ -128,13 +128,70 @@ pub fn forward_flops(c: &WmConfig) -> f64 {
     PhaseFlops::new(c).total()
 }
 
-fn time_update(config: &WmConfig, updates: usize) -> Result<(WmTiming, usize)> {
+/// The optimiser of each kernel set: the fused Adam, or (for the baseline) candle_nn's AdamW
+/// with weight decay off and clipping through tensor ops, as before the speed work.
+enum BenchOptimiser {
+    Fused(Adam),
+    Candle(candle_nn::AdamW),
+}
+
+impl BenchOptimiser {
+    fn new(kernels: Kernels, vars: &[candle_core::Var], lr: f64) -> Result<Self> {
+        use candle_nn::Optimizer;
+        Ok(match kernels {
+            Kernels::Fast => Self::Fused(Adam::new(vars.to_vec(), lr)?),
+            Kernels::Candle => Self::Candle(candle_nn::AdamW::new(
+                vars.to_vec(),
+                candle_nn::ParamsAdamW {
+                    lr,
+                    weight_decay: 0.0,
+                    ..Default::default()
+                },
+            )?),
+        })
+    }
+
+    fn clip_and_step(
+        &mut self,
+        vars: &[candle_core::Var],
+        mut grads: candle_core::backprop::GradStore,
+    ) -> Result<()> {
+        use candle_nn::Optimizer;
+        match self {
+            Self::Fused(adam) => {
+                let norm = grad_norm(vars, &grads)?;
+                adam.step_scaled(&grads, clip_scale(norm, WM_GRAD_CLIP))?;
+            }
+            Self::Candle(adamw) => {
+                let mut norm2 = 0.0f64;
+                for v in vars {
+                    if let Some(g) = grads.get(v.as_tensor()) {
+                        norm2 += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+                    }
+                }
+                let scale = clip_scale(norm2.sqrt(), WM_GRAD_CLIP);
+                if scale < 1.0 {
+                    for v in vars {
+                        if let Some(g) = grads.remove(v.as_tensor()) {
+                            grads.insert(v.as_tensor(), g.affine(scale, 0.0)?);
+                        }
+                    }
+                }
+                adamw.step(&grads)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn time_update(config: &WmConfig, kernels: Kernels, updates: usize) -> Result<(WmTiming, usize)> {
     let device = Device::Cpu;
     let params = Params::seeded(0, &device);
+    params.set_kernels(kernels);
     let wm = WorldModel::new(&params, config.clone())?;
     let count: usize = params.vars().values().map(|v| v.elem_count()).sum();
     let vars: Vec<_> = params.vars().into_values().collect();
-    let mut opt = Adam::new(vars.clone(), config.learning_rate)?;
+    let mut opt = BenchOptimiser::new(kernels, &vars, config.learning_rate)?;
     let (b, t, s) = (config.batch, config.seq_len, config.tokenizer.image);
     // The same batch for every kernel set: a fixed seed, not candle's unseeded CPU rng.
     let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -173,8 +230,7 @@ fn time_update(config: &WmConfig, updates: usize) -> Result<(WmTiming, usize)> {
         let grads = l.total.backward()?;
         let backward = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        let norm = grad_norm(&vars, &grads)?;
-        opt.step_scaled(&grads, clip_scale(norm, WM_GRAD_CLIP))?;
+        opt.clip_and_step(&vars, grads)?;
         let optimiser = t1.elapsed().as_secs_f64();
         // The first update warms caches and allocator; it is not timed.
         if step > 0 {
@@ -215,7 +271,7 @@ fn time_update(config: &WmConfig, updates: usize) -> Result<(WmTiming, usize)> {
         Ok(())
     })?;
     let timing = WmTiming {
-        kernels: format!("{:?}", config.kernels).to_lowercase(),
+        kernels: format!("{kernels:?}").to_lowercase(),
         ms_per_update: ms_update,
         ms_per_imagination: ms_imagine,
         gflops_per_sec: 3.0 * flops.total() / (ms_update / 1e3) / 1e9,
@@ -235,9 +291,9 @@ fn time_update(config: &WmConfig, updates: usize) -> Result<(WmTiming, usize)> {
 pub fn bench_wm(preset_name: &str, updates: usize, baseline: bool) -> Result<WmBench> {
     let config = preset(preset_name)?;
     let updates = updates.max(1);
-    let (fast, count) = time_update(&config.clone().with_kernels(Kernels::Fast), updates)?;
+    let (fast, count) = time_update(&config, Kernels::Fast, updates)?;
     let baseline = if baseline {
-        Some(time_update(&config.clone().with_kernels(Kernels::Candle), updates)?.0)
+        Some(time_update(&config, Kernels::Candle, updates)?.0)
     } else {
         None
     };

@@ -34,3 +34,32 @@ pub fn world_fingerprint(scenario: &str, seed: u32, steps: u32) -> Result<String
     env::fingerprint(scenario, u64::from(seed), steps as usize)
         .map_err(|e| JsError::new(&e.to_string()))
 }
+
+#[wasm_bindgen]
+extern "C" {
+    #[wasm_bindgen(js_namespace = Date)]
+    fn now() -> f64;
+}
+
+/// Tokenizer speed in this runtime, as JSON: `{"candle": {decode_ms, train_step_ms}, "fast":
+/// {...}}` for the `cpu` preset's 64 × 64 tokenizer on `batch` frames (median of `reps`).
+#[wasm_bindgen(js_name = tokenizerSpeed)]
+pub fn tokenizer_speed(batch: u32, reps: u32) -> Result<String, JsError> {
+    use dynadreamer_core::nn::Kernels;
+    use dynadreamer_core::wm::{model::WmConfig, tokenizer};
+    let config = WmConfig::cpu().tokenizer;
+    let run = |kernels| {
+        tokenizer::speed(config.clone(), kernels, batch as usize, reps as usize, &now)
+            .map_err(|e| JsError::new(&e.to_string()))
+    };
+    let (candle, fast) = (run(Kernels::Candle)?, run(Kernels::Fast)?);
+    Ok(format!(
+        "{{\"candle\": {{\"decode_ms\": {:.2}, \"train_step_ms\": {:.2}}}, \"fast\": {{\"decode_ms\": {:.2}, \"train_step_ms\": {:.2}}}, \"decode_speedup\": {:.2}, \"train_step_speedup\": {:.2}}}",
+        candle.decode_ms,
+        candle.train_step_ms,
+        fast.decode_ms,
+        fast.train_step_ms,
+        candle.decode_ms / fast.decode_ms,
+        candle.train_step_ms / fast.train_step_ms
+    ))
+}

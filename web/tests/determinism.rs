@@ -36,3 +36,67 @@ fn world_fingerprint_matches_the_native_golden_value() {
 fn bad_scenario_is_an_error_not_a_panic() {
     assert!(world_fingerprint("moon", 1, 10).is_err());
 }
+
+/// The gemm kernels run in wasm and time against candle's built-in ones (figures printed).
+#[wasm_bindgen_test]
+fn tokenizer_speed_reports_both_kernel_sets() {
+    let json = dynadreamer_web::tokenizer_speed(2, 1).unwrap();
+    wasm_bindgen_test::console_log!("tokenizer speed (wasm, batch 2): {json}");
+    for key in [
+        "\"candle\"",
+        "\"fast\"",
+        "decode_ms",
+        "train_step_ms",
+        "decode_speedup",
+    ] {
+        assert!(json.contains(key), "{key} in {json}");
+    }
+}
+
+/// The gemm convolution equals candle's in wasm too (simd128 kernels), forward and backward.
+#[wasm_bindgen_test]
+fn gemm_conv_matches_candle_in_wasm() {
+    use candle_core::{Device, Tensor, Var};
+    let values = |n: usize, seed: usize| -> Vec<f32> {
+        (0..n)
+            .map(|i| (((i + seed) * 7919) % 199) as f32 / 99.0 - 1.0)
+            .collect()
+    };
+    let x = Var::from_vec(values(2 * 3 * 16 * 16, 1), (2, 3, 16, 16), &Device::Cpu).unwrap();
+    let w = Var::from_vec(values(8 * 3 * 4 * 4, 2), (8, 3, 4, 4), &Device::Cpu).unwrap();
+    let b = Var::from_vec(values(8, 3), 8, &Device::Cpu).unwrap();
+    let fast = dynadreamer_core::conv::conv2d(&x, &w, &b, 2, 1).unwrap();
+    let reference = x
+        .conv2d(&w, 1, 2, 1, 1)
+        .unwrap()
+        .broadcast_add(&b.reshape((1, 8, 1, 1)).unwrap())
+        .unwrap();
+    let max = |t: &Tensor| {
+        t.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let rel = |a: &Tensor, r: &Tensor| max(&(a - r).unwrap()) / max(r);
+    assert!(rel(&fast, &reference) < 1e-5);
+    let weights =
+        Tensor::from_vec(values(fast.elem_count(), 4), fast.dims(), &Device::Cpu).unwrap();
+    let g_fast = (&fast * &weights)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let g_ref = (&reference * &weights)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    for v in [&x, &w, &b] {
+        let (a, r) = (g_fast.get(v).unwrap(), g_ref.get(v).unwrap());
+        assert!(rel(a, r) < 1e-4, "gradient {}", rel(a, r));
+    }
+}

@@ -67,10 +67,6 @@ pub struct WmConfig {
     pub beta_rep: f64,
     pub learning_rate: f64,
     pub reward_bins: usize,
-    /// Kernels of the stem and the Transformer's FFN (the tokenizer has its own setting;
-    /// `with_kernels` sets both).
-    #[serde(default)]
-    pub kernels: Kernels,
 }
 
 impl WmConfig {
@@ -83,7 +79,6 @@ impl WmConfig {
                 channels: 32,
                 groups: 32,
                 classes: 32,
-                kernels: Kernels::Fast,
             },
             layers: 2,
             width: 512,
@@ -97,7 +92,6 @@ impl WmConfig {
             beta_rep: 0.1,
             learning_rate: 1e-4,
             reward_bins: 255,
-            kernels: Kernels::Fast,
         }
     }
 
@@ -109,7 +103,6 @@ impl WmConfig {
                 channels: 32,
                 groups: 32,
                 classes: 32,
-                kernels: Kernels::Fast,
             },
             width: 256,
             heads: 4,
@@ -127,7 +120,6 @@ impl WmConfig {
                 channels: 4,
                 groups: 8,
                 classes: 8,
-                kernels: Kernels::Fast,
             },
             layers: 1,
             width: 32,
@@ -150,15 +142,7 @@ impl WmConfig {
             max_len: self.seq_len.max(64),
             context: self.context,
             block: self.variant.block(),
-            kernels: self.kernels,
         }
-    }
-
-    /// The same model computed with other kernels.
-    pub fn with_kernels(mut self, kernels: Kernels) -> Self {
-        self.kernels = kernels;
-        self.tokenizer.kernels = kernels;
-        self
     }
 }
 
@@ -222,6 +206,7 @@ pub struct WorldModel {
     reward_head: Mlp,
     continue_head: Mlp,
     pub two_hot: TwoHot,
+    kernels: Kernels,
 }
 
 impl WorldModel {
@@ -249,6 +234,7 @@ impl WorldModel {
             )?,
             continue_head: Mlp::new(&p.pp("continue_head"), &[d, d, 1], Activation::Silu, false)?,
             two_hot: TwoHot::new(config.reward_bins, 20.0),
+            kernels: p.kernels(),
             config,
         })
     }
@@ -266,7 +252,7 @@ impl WorldModel {
         };
         let h = silu_with(
             &layer_norm(&self.stem_in.forward(&input)?, 1e-5)?,
-            self.config.kernels,
+            self.kernels,
         )?;
         layer_norm(&self.stem_out.forward(&h)?, 1e-5)
     }

@@ -7,7 +7,7 @@
 use candle_core::{Result, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::conv;
+use crate::conv::{self, Post};
 use crate::nn::{silu_with, Init, Kernels, Linear, Params};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -20,9 +20,6 @@ pub struct TokenizerConfig {
     /// Categorical groups × classes of the latent (32 × 32).
     pub groups: usize,
     pub classes: usize,
-    /// Which kernels run the convolutions and SiLUs (same numbers; `candle` is the reference).
-    #[serde(default)]
-    pub kernels: Kernels,
 }
 
 impl TokenizerConfig {
@@ -36,21 +33,17 @@ impl TokenizerConfig {
     }
 }
 
-/// A conv or transposed-conv layer with kernel 4, stride 2, padding 1.
-struct Conv {
+/// A conv or transposed-conv layer with kernel 4, stride 2, padding 1, computed with the
+/// kernels of its parameter store.
+pub struct ConvLayer {
     weight: Tensor,
     bias: Tensor,
     transposed: bool,
     backend: Kernels,
 }
 
-impl Conv {
-    fn new(
-        p: &Params,
-        (inputs, outputs): (usize, usize),
-        transposed: bool,
-        backend: Kernels,
-    ) -> Result<Self> {
+impl ConvLayer {
+    pub fn new(p: &Params, (inputs, outputs): (usize, usize), transposed: bool) -> Result<Self> {
         let fan_in = inputs * 16;
         let shape = if transposed {
             [inputs, outputs, 4, 4]
@@ -61,33 +54,47 @@ impl Conv {
             weight: p.get(&shape, "weight", Init::FanIn(fan_in))?,
             bias: p.get(&[outputs], "bias", Init::FanIn(fan_in))?,
             transposed,
-            backend,
+            backend: p.kernels(),
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// Forward FLOPs of a (batch, inputs, side, side) input: 2·k²·C_in·C_out per pixel of the
+    /// smaller side.
+    pub fn forward_flops(&self, batch: usize, side: usize) -> f64 {
+        let d = self.weight.dims();
+        let small = if self.transposed { side } else { side / 2 };
+        2.0 * 16.0 * (d[0] * d[1] * small * small * batch) as f64
+    }
+
+    /// The layer, then `post`.
+    pub fn forward(&self, x: &Tensor, post: Post) -> Result<Tensor> {
         let (w, b) = (&self.weight, &self.bias);
         match (self.backend, self.transposed) {
-            (Kernels::Fast, false) => return conv::conv2d(x, w, b, 2, 1),
-            (Kernels::Fast, true) => return conv::conv_transpose2d(x, w, b, 2, 1),
-            (Kernels::Candle, _) => {}
+            (Kernels::Fast, false) => conv::conv2d_post(x, w, b, 2, 1, post),
+            (Kernels::Fast, true) => conv::conv_transpose2d_post(x, w, b, 2, 1, post),
+            (Kernels::Candle, transposed) => {
+                let y = if transposed {
+                    x.conv_transpose2d(w, 1, 0, 2, 1)?
+                } else {
+                    x.conv2d(w, 1, 2, 1, 1)?
+                };
+                let y = y.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?)?;
+                match post {
+                    Post::Silu => y.silu(),
+                    Post::Linear => Ok(y),
+                }
+            }
         }
-        let y = if self.transposed {
-            x.conv_transpose2d(&self.weight, 1, 0, 2, 1)?
-        } else {
-            x.conv2d(&self.weight, 1, 2, 1, 1)?
-        };
-        let channels = self.bias.dim(0)?;
-        y.broadcast_add(&self.bias.reshape((1, channels, 1, 1))?)
     }
 }
 
 pub struct Tokenizer {
     pub config: TokenizerConfig,
-    encoder: Vec<Conv>,
+    encoder: Vec<ConvLayer>,
     to_logits: Linear,
     from_latent: Linear,
-    decoder: Vec<Conv>,
+    decoder: Vec<ConvLayer>,
+    kernels: Kernels,
 }
 
 impl Tokenizer {
@@ -103,11 +110,10 @@ impl Tokenizer {
         let mut encoder = Vec::new();
         let mut inputs = 3;
         for (i, &w) in widths.iter().enumerate() {
-            encoder.push(Conv::new(
+            encoder.push(ConvLayer::new(
                 &p.pp(&format!("encoder.{i}")),
                 (inputs, w),
                 false,
-                config.kernels,
             )?);
             inputs = w;
         }
@@ -119,11 +125,10 @@ impl Tokenizer {
         for i in 0..n {
             let from = widths[n - 1 - i];
             let to = if i + 1 < n { widths[n - 2 - i] } else { 3 };
-            decoder.push(Conv::new(
+            decoder.push(ConvLayer::new(
                 &p.pp(&format!("decoder.{i}")),
                 (from, to),
                 true,
-                config.kernels,
             )?);
         }
         Ok(Self {
@@ -132,6 +137,7 @@ impl Tokenizer {
             to_logits,
             from_latent,
             decoder,
+            kernels: p.kernels(),
         })
     }
 
@@ -146,7 +152,7 @@ impl Tokenizer {
         }
         let mut x = images.clone();
         for conv in &self.encoder {
-            x = silu_with(&conv.forward(&x)?, self.config.kernels)?;
+            x = conv.forward(&x, Post::Silu)?;
         }
         self.to_logits.forward(&x.flatten_from(1)?)?.reshape((
             batch,
@@ -159,13 +165,11 @@ impl Tokenizer {
     pub fn decode(&self, latent: &Tensor) -> Result<Tensor> {
         let batch = latent.dim(0)?;
         let top = self.config.channels << (self.config.layers() - 1);
-        let mut x = silu_with(&self.from_latent.forward(latent)?, self.config.kernels)?
+        let mut x = silu_with(&self.from_latent.forward(latent)?, self.kernels)?
             .reshape((batch, top, 4, 4))?;
         for (i, conv) in self.decoder.iter().enumerate() {
-            x = conv.forward(&x)?;
-            if i + 1 < self.decoder.len() {
-                x = silu_with(&x, self.config.kernels)?;
-            }
+            let last = i + 1 == self.decoder.len();
+            x = conv.forward(&x, if last { Post::Linear } else { Post::Silu })?;
         }
         Ok(x)
     }
@@ -175,4 +179,54 @@ impl Tokenizer {
         let batch = images.dim(0)?;
         (decoded - images)?.sqr()?.sum_all()? / batch as f64
     }
+}
+
+/// Median milliseconds of the tokenizer's two uses: decoding `batch` latents (what the demo
+/// does per imagined frame batch) and an encoder + decoder training step on `batch` images.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct TokenizerSpeed {
+    pub decode_ms: f64,
+    pub train_step_ms: f64,
+}
+
+/// Times the tokenizer of `config` built with `kernels`, `reps` runs after one warm-up, with
+/// the platform's clock `now_ms` (std's `Instant` does not exist on wasm32-unknown-unknown).
+pub fn speed(
+    config: TokenizerConfig,
+    kernels: Kernels,
+    batch: usize,
+    reps: usize,
+    now_ms: &dyn Fn() -> f64,
+) -> Result<TokenizerSpeed> {
+    let device = candle_core::Device::Cpu;
+    let params = Params::seeded(0, &device);
+    params.set_kernels(kernels);
+    let tok = Tokenizer::new(&params, config.clone())?;
+    let side = config.image;
+    let pixels: Vec<f32> = (0..batch * 3 * side * side)
+        .map(|i| ((i * 7919) % 256) as f32 / 255.0)
+        .collect();
+    let images = Tensor::from_vec(pixels, (batch, 3, side, side), &device)?;
+    let latent = (tok.encode(&images)?.flatten_from(1)? * 0.1)?.detach();
+    let median = |f: &dyn Fn() -> Result<()>| -> Result<f64> {
+        f()?;
+        let mut times = Vec::with_capacity(reps.max(1));
+        for _ in 0..reps.max(1) {
+            let t0 = now_ms();
+            f()?;
+            times.push(now_ms() - t0);
+        }
+        times.sort_by(f64::total_cmp);
+        Ok(times[times.len() / 2])
+    };
+    let decode_ms = median(&|| tok.decode(&latent).map(drop))?;
+    let train_step_ms = median(&|| {
+        let z = tok.encode(&images)?.flatten_from(1)?;
+        let loss = tok.reconstruction_loss(&tok.decode(&z)?, &images)?;
+        loss.backward().map(drop)
+    })?;
+    Ok(TokenizerSpeed {
+        decode_ms,
+        train_step_ms,
+    })
 }

@@ -46,7 +46,6 @@ pub struct TransformerConfig {
     /// |ψ| for modulated blocks.
     pub context: usize,
     pub block: BlockKind,
-    pub kernels: Kernels,
 }
 
 /// Keys and values of every layer for the tokens seen so far: (batch, heads, len, head_dim).
@@ -173,7 +172,7 @@ impl Block {
             } else {
                 Some(AffineNorm::new(&p.pp("norm_ffn"), d)?)
             },
-            kernels: c.kernels,
+            kernels: p.kernels(),
         })
     }
 
