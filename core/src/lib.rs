@@ -8,6 +8,7 @@
 //! - [`wm`]: the Transformer world model (in progress).
 //! - [`util`]: seeded sampling and trajectory hashing shared by every module.
 
+pub mod agent;
 pub mod conv;
 pub mod egodyn;
 pub mod metrics;

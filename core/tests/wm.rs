@@ -546,3 +546,68 @@ fn tokenizer_gemm_and_candle_kernels_give_the_same_loss_and_gradients() {
         );
     }
 }
+
+#[test]
+fn agent_imagines_in_the_world_model_and_updates_on_the_rollout() {
+    use dynadreamer_core::agent::{Agent, AgentConfig};
+    use dynadreamer_core::wm::model::{WarmUp, WmConfig, WorldModel};
+    let config = WmConfig {
+        variant: dynadreamer_core::wm::model::WmVariant::Storm,
+        ..WmConfig::smoke()
+    };
+    let params = Params::seeded(11, &Device::Cpu);
+    let wm = WorldModel::new(&params, config.clone()).unwrap();
+    let inputs = config.tokenizer.latent() + config.width;
+    let mut agent = Agent::new(
+        Params::seeded(12, &Device::Cpu),
+        AgentConfig::smoke(),
+        inputs,
+    )
+    .unwrap();
+    let (b, k, horizon) = (2, 3, 5);
+    let frames = bev_batch(64, b * k).reshape((b, k, 3, 64, 64)).unwrap();
+    let actions = randn(&[b, k, 2], 50);
+    let start = WarmUp {
+        frames: &frames,
+        actions: &actions,
+        psi: None,
+    };
+    let run = |seed: u64| {
+        let (mut wm_rng, mut actor_rng) = (
+            ChaCha8Rng::seed_from_u64(seed),
+            ChaCha8Rng::seed_from_u64(seed + 1),
+        );
+        agent
+            .imagine(
+                &wm,
+                start,
+                horizon,
+                &mut wm_rng,
+                &mut actor_rng,
+                |p, _, _| Ok(p.clone()),
+            )
+            .unwrap()
+    };
+    let rollout = run(3);
+    assert_eq!(rollout.features.len(), horizon + 1);
+    assert_eq!(rollout.features[horizon].dims(), [b, inputs]);
+    assert_eq!(rollout.samples.len(), horizon);
+    assert_eq!(rollout.samples[0].dims(), [b, 2]);
+    // The same seeds give the same rollout.
+    let again = run(3);
+    let flat = |r: &dynadreamer_core::agent::Rollout| {
+        Tensor::cat(&r.samples, 0)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    assert_eq!(flat(&rollout), flat(&again));
+    let losses = agent.update(&rollout).unwrap();
+    assert!(
+        losses.actor.is_finite() && losses.critic.is_finite(),
+        "{losses:?}"
+    );
+    assert!(losses.critic_grad_norm > 0.0 && losses.actor_grad_norm > 0.0);
+}

@@ -375,6 +375,9 @@ pub struct Imagined {
     pub continues: Vec<Tensor>,
     /// ν_t of each step (1 while the sample has not been predicted to terminate), (H, B).
     pub alive: Vec<Tensor>,
+    /// The state after the last action, s_H = (h_H, z_H ~ prior(h_H)), for bootstrapping.
+    pub final_hidden: Tensor,
+    pub final_latent: Tensor,
 }
 
 impl WorldModel {
@@ -420,6 +423,8 @@ impl WorldModel {
             rewards: Vec::new(),
             continues: Vec::new(),
             alive: Vec::new(),
+            final_hidden: h.clone(),
+            final_latent: Tensor::zeros((b, c.latent()), candle_core::DType::F32, frames.device())?,
         };
         for _ in 0..horizon {
             let prior = self.prior(&h)?;
@@ -446,6 +451,10 @@ impl WorldModel {
             }
             alive = alive.mul(&cont.ge(0.5)?.to_dtype(candle_core::DType::F32)?)?;
         }
+        out.final_latent = straight_through_sample(&self.prior(&h)?, rng)?
+            .reshape((b, c.latent()))?
+            .detach();
+        out.final_hidden = h;
         Ok(out)
     }
 }

@@ -1,0 +1,97 @@
+//! The actor π_θ(a | s) (DESIGN.md §6): an MLP on the state features [z, h] (plus ψ for
+//! VD-STORM) to a bounded normal per action dimension, mean tanh(m) ∈ (−1, 1) and standard
+//! deviation σ = σ_min + (σ_max − σ_min)·sigmoid(s + 2) ∈ (0.1, 1). Samples are drawn from our
+//! seeded stream (candle's CPU generator cannot be seeded) and clipped to [−1, 1] before they
+//! reach the world model or the car; REINFORCE scores the unclipped sample.
+
+use candle_core::{Result, Tensor, D};
+use rand_chacha::ChaCha8Rng;
+
+use crate::nn::{sigmoid, Activation, Mlp, Params};
+use crate::util::uniform;
+
+/// ln √(2π).
+const HALF_LN_TWO_PI: f64 = 0.918_938_533_204_672_8;
+
+pub struct Actor {
+    mlp: Mlp,
+    actions: usize,
+    min_std: f64,
+    max_std: f64,
+}
+
+/// A diagonal normal over actions, (B, A) mean and standard deviation.
+pub struct ActionDist {
+    pub mean: Tensor,
+    pub std: Tensor,
+}
+
+impl Actor {
+    /// `inputs` state features, `hidden` units in each of `layers` hidden layers.
+    pub fn new(
+        p: &Params,
+        inputs: usize,
+        hidden: usize,
+        layers: usize,
+        actions: usize,
+        (min_std, max_std): (f64, f64),
+    ) -> Result<Self> {
+        let mut sizes = vec![inputs];
+        sizes.extend(std::iter::repeat_n(hidden, layers));
+        sizes.push(2 * actions);
+        Ok(Self {
+            mlp: Mlp::new(p, &sizes, Activation::Silu, false)?,
+            actions,
+            min_std,
+            max_std,
+        })
+    }
+
+    /// The action distribution of features (B, inputs).
+    pub fn dist(&self, features: &Tensor) -> Result<ActionDist> {
+        let out = self.mlp.forward(features)?;
+        let a = self.actions;
+        let mean = out.narrow(D::Minus1, 0, a)?.tanh()?;
+        let raw_std = (out.narrow(D::Minus1, a, a)? + 2.0)?;
+        let std = sigmoid(&raw_std)?.affine(self.max_std - self.min_std, self.min_std)?;
+        Ok(ActionDist { mean, std })
+    }
+}
+
+/// A standard normal draw (Box–Muller on two uniforms of the seeded stream).
+pub fn standard_normal(rng: &mut ChaCha8Rng) -> f64 {
+    let u1 = uniform(rng, f64::MIN_POSITIVE, 1.0);
+    let u2 = uniform(rng, 0.0, 1.0);
+    libm::sqrt(-2.0 * libm::log(u1)) * libm::cos(std::f64::consts::TAU * u2)
+}
+
+impl ActionDist {
+    /// An unclipped sample μ + σ·ε, detached.
+    pub fn sample(&self, rng: &mut ChaCha8Rng) -> Result<Tensor> {
+        let noise: Vec<f32> = (0..self.mean.elem_count())
+            .map(|_| standard_normal(rng) as f32)
+            .collect();
+        let noise = Tensor::from_vec(noise, self.mean.shape(), self.mean.device())?;
+        (&self.mean + self.std.mul(&noise)?)?.detach().contiguous()
+    }
+
+    /// log π(x) summed over action dimensions, (B,).
+    pub fn log_prob(&self, x: &Tensor) -> Result<Tensor> {
+        let z = ((x - &self.mean)? / &self.std)?;
+        let per_dim = ((z.sqr()? * -0.5)? - self.std.log()?)?.affine(1.0, -HALF_LN_TWO_PI)?;
+        per_dim.sum(D::Minus1)
+    }
+
+    /// Differential entropy Σ ½·ln(2πe·σ²), (B,).
+    pub fn entropy(&self) -> Result<Tensor> {
+        self.std
+            .log()?
+            .affine(1.0, 0.5 + HALF_LN_TWO_PI)?
+            .sum(D::Minus1)
+    }
+}
+
+/// The action the world model and the car receive: a sample clipped to [−1, 1].
+pub fn clip_action(sample: &Tensor) -> Result<Tensor> {
+    sample.clamp(-1f32, 1f32)
+}

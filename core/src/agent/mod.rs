@@ -1,0 +1,306 @@
+//! The actor-critic of DESIGN.md §6, trained only on imagined rollouts (Algorithm
+//! `alg:dd-combined`, last line): actor and critic on the detached state [z, h], λ-returns of
+//! Eq. (`eq:lambda-return`) bootstrapped from the critic, REINFORCE with the advantage scaled by
+//! max(1, P95 − P5) of the returns and an entropy bonus 3e-4, a two-hot critic regressed on the
+//! λ-returns and regularised towards the λ-returns of its slow EMA copy, each with its own Adam.
+
+pub mod actor;
+pub mod critic;
+pub mod returns;
+
+use candle_core::{Result, Tensor};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use self::actor::{clip_action, Actor};
+use self::critic::{ema_update, Critic};
+use self::returns::{lambda_returns, ReturnNormaliser};
+use crate::nn::Params;
+use crate::optim::{clip_scale, grad_norm, Adam};
+use crate::wm::model::{WarmUp, WorldModel};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentConfig {
+    /// Hidden units per MLP layer and hidden layers, actor and critic alike.
+    pub hidden: usize,
+    pub layers: usize,
+    /// γ and λ of Eq. (`eq:lambda-return`).
+    pub gamma: f64,
+    pub lambda: f64,
+    /// η of the entropy bonus.
+    pub entropy: f64,
+    pub learning_rate: f64,
+    /// Global-norm clip of each module's gradient.
+    pub grad_clip: f64,
+    /// EMA rate of the slow critic per update.
+    pub slow_rate: f64,
+    /// EMA decay of the return percentiles.
+    pub return_decay: f64,
+    pub min_std: f64,
+    pub max_std: f64,
+    pub bins: usize,
+    pub actions: usize,
+}
+
+impl AgentConfig {
+    /// The paper's hyperparameters (Table of hyperparameters; DreamerV3 sizes).
+    pub fn paper() -> Self {
+        Self {
+            hidden: 512,
+            layers: 2,
+            gamma: 0.99,
+            lambda: 0.95,
+            entropy: 3e-4,
+            learning_rate: 3e-5,
+            grad_clip: 100.0,
+            slow_rate: 0.02,
+            return_decay: 0.99,
+            min_std: 0.1,
+            max_std: 1.0,
+            bins: 255,
+            actions: 2,
+        }
+    }
+
+    /// Narrower MLPs for this machine.
+    pub fn cpu() -> Self {
+        Self {
+            hidden: 256,
+            ..Self::paper()
+        }
+    }
+
+    /// Seconds, for tests.
+    pub fn smoke() -> Self {
+        Self {
+            hidden: 32,
+            layers: 1,
+            bins: 31,
+            learning_rate: 1e-3,
+            ..Self::paper()
+        }
+    }
+}
+
+/// One batch of imagined rollouts as the agent learns from it; every tensor detached.
+pub struct Rollout {
+    /// s_0 … s_H as actor/critic features (B, F), H + 1 of them.
+    pub features: Vec<Tensor>,
+    /// The unclipped action samples a_0 … a_{H−1} (B, A).
+    pub samples: Vec<Tensor>,
+    /// r̂ and n̂ after each action (B,).
+    pub rewards: Vec<Tensor>,
+    pub continues: Vec<Tensor>,
+    /// ν_t: 1 while the sample has not been predicted to terminate before step t (B,).
+    pub alive: Vec<Tensor>,
+}
+
+/// What one agent update reports, by name.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct AgentLosses {
+    pub actor: f32,
+    pub critic: f32,
+    pub entropy: f32,
+    pub return_mean: f32,
+    pub value_mean: f32,
+    pub return_scale: f32,
+    pub actor_grad_norm: f64,
+    pub critic_grad_norm: f64,
+}
+
+pub struct Agent {
+    pub config: AgentConfig,
+    /// Actor under `actor.`, critic under `critic.`, the slow critic under `slow_critic.`.
+    pub params: Params,
+    actor: Actor,
+    critic: Critic,
+    slow_critic: Critic,
+    actor_opt: Adam,
+    critic_opt: Adam,
+    actor_vars: Vec<candle_core::Var>,
+    critic_vars: Vec<candle_core::Var>,
+    pub normaliser: ReturnNormaliser,
+    pub updates: usize,
+}
+
+fn vars_under(params: &Params, prefix: &str) -> Vec<candle_core::Var> {
+    params
+        .vars()
+        .into_iter()
+        .filter(|(name, _)| name.starts_with(prefix))
+        .map(|(_, v)| v)
+        .collect()
+}
+
+impl Agent {
+    /// A fresh agent on `inputs` state features (|z| + |h|, plus |ψ| for VD-STORM).
+    pub fn new(params: Params, config: AgentConfig, inputs: usize) -> Result<Self> {
+        let c = &config;
+        let actor = Actor::new(
+            &params.pp("actor"),
+            inputs,
+            c.hidden,
+            c.layers,
+            c.actions,
+            (c.min_std, c.max_std),
+        )?;
+        let critic = Critic::new(&params.pp("critic"), inputs, c.hidden, c.layers, c.bins)?;
+        let slow_critic = Critic::new(
+            &params.pp("slow_critic"),
+            inputs,
+            c.hidden,
+            c.layers,
+            c.bins,
+        )?;
+        // The slow copy starts as the critic.
+        ema_update(&params, "slow_critic.", "critic.", 1.0)?;
+        let actor_vars = vars_under(&params, "actor.");
+        let critic_vars = vars_under(&params, "critic.");
+        Ok(Self {
+            actor_opt: Adam::new(actor_vars.clone(), c.learning_rate)?,
+            critic_opt: Adam::new(critic_vars.clone(), c.learning_rate)?,
+            normaliser: ReturnNormaliser::new(c.return_decay as f32),
+            config,
+            params,
+            actor,
+            critic,
+            slow_critic,
+            actor_vars,
+            critic_vars,
+            updates: 0,
+        })
+    }
+
+    /// An action for features (B, F): a clipped sample when exploring, else the mean.
+    pub fn act(&self, features: &Tensor, rng: &mut ChaCha8Rng, explore: bool) -> Result<Tensor> {
+        let dist = self.actor.dist(&features.detach())?;
+        if explore {
+            clip_action(&dist.sample(rng)?)
+        } else {
+            Ok(dist.mean.detach())
+        }
+    }
+
+    /// V(s) of features (B, F), detached.
+    pub fn value(&self, features: &Tensor) -> Result<Tensor> {
+        Ok(self.critic.value(&features.detach())?.detach())
+    }
+
+    /// Imagines `horizon` steps from `start` with the actor (Algorithm `alg:dd-combined`):
+    /// `next_psi` is the ego-dynamics update of ψ, as `WorldModel::imagine` takes it.
+    pub fn imagine(
+        &self,
+        wm: &WorldModel,
+        start: WarmUp<'_>,
+        horizon: usize,
+        wm_rng: &mut ChaCha8Rng,
+        actor_rng: &mut ChaCha8Rng,
+        next_psi: impl FnMut(&Tensor, &Tensor, &Tensor) -> Result<Tensor>,
+    ) -> Result<Rollout> {
+        let mut samples = Vec::with_capacity(horizon);
+        let imagined = wm.imagine(
+            start,
+            horizon,
+            wm_rng,
+            |h, z| {
+                let features = Tensor::cat(&[z, h], 1)?;
+                let sample = self.actor.dist(&features)?.sample(actor_rng)?;
+                samples.push(sample.clone());
+                clip_action(&sample)
+            },
+            next_psi,
+        )?;
+        let mut features = Vec::with_capacity(horizon + 1);
+        for (z, h) in imagined.latents.iter().zip(&imagined.hidden) {
+            features.push(Tensor::cat(&[z, h], 1)?);
+        }
+        features.push(Tensor::cat(
+            &[&imagined.final_latent, &imagined.final_hidden],
+            1,
+        )?);
+        Ok(Rollout {
+            features,
+            samples,
+            rewards: imagined.rewards,
+            continues: imagined.continues,
+            alive: imagined.alive,
+        })
+    }
+
+    /// One actor and one critic update on `rollout`, then the slow critic's EMA step.
+    pub fn update(&mut self, rollout: &Rollout) -> Result<AgentLosses> {
+        let horizon = rollout.samples.len();
+        if horizon == 0 || rollout.features.len() != horizon + 1 {
+            return Err(candle_core::Error::Msg(format!(
+                "agent: {} feature steps for {horizon} actions (expected one more)",
+                rollout.features.len()
+            )));
+        }
+        let batch = rollout.samples[0].dim(0)?;
+        let c = self.config.clone();
+        let all = Tensor::cat(&rollout.features, 0)?.detach();
+        let rows = |t: &Tensor| -> Result<Vec<Vec<f32>>> {
+            t.reshape((horizon + 1, batch))?.to_vec2::<f32>()
+        };
+        let logits = self.critic.logits(&all)?;
+        let values = rows(&self.critic.two_hot.decode_logits(&logits)?.detach())?;
+        let slow_values = rows(&self.slow_critic.value(&all)?.detach())?;
+        let to_rows = |v: &[Tensor]| -> Result<Vec<Vec<f32>>> {
+            v.iter().map(|t| t.to_vec1::<f32>()).collect()
+        };
+        let (rewards, continues) = (to_rows(&rollout.rewards)?, to_rows(&rollout.continues)?);
+        let (gamma, lambda) = (c.gamma as f32, c.lambda as f32);
+        let returns = lambda_returns(&rewards, &continues, &values, gamma, lambda);
+        let slow_returns = lambda_returns(&rewards, &continues, &slow_values, gamma, lambda);
+        let flat: Vec<f32> = returns.concat();
+        self.normaliser.update(&flat);
+        let scale = self.normaliser.scale();
+        let advantages: Vec<f32> = returns
+            .iter()
+            .zip(&values)
+            .flat_map(|(g, v)| g.iter().zip(v).map(|(g, v)| (g - v) / scale))
+            .collect();
+        let device = all.device();
+        let advantages = Tensor::from_vec(advantages, horizon * batch, device)?;
+        let weights = Tensor::cat(&rollout.alive, 0)?.detach();
+        let weight_sum = weights.sum_all()?.to_scalar::<f32>()?.max(1e-6) as f64;
+
+        let states = all.narrow(0, 0, horizon * batch)?;
+        let dist = self.actor.dist(&states)?;
+        let samples = Tensor::cat(&rollout.samples, 0)?.detach();
+        let log_prob = dist.log_prob(&samples)?;
+        let entropy = dist.entropy()?;
+        let reinforce = (log_prob * &advantages)?.mul(&weights)?.sum_all()?;
+        let bonus = entropy.mul(&weights)?.sum_all()?;
+        let actor_loss = ((reinforce + bonus.affine(c.entropy, 0.0)?)?.neg()? / weight_sum)?;
+
+        let step_logits = logits.narrow(0, 0, horizon * batch)?;
+        let critic_loss = (self.critic.loss(&step_logits, &flat, &weights)?
+            + self
+                .critic
+                .loss(&step_logits, &slow_returns.concat(), &weights)?)?;
+
+        let grads = (&actor_loss + &critic_loss)?.backward()?;
+        let actor_norm = grad_norm(&self.actor_vars, &grads)?;
+        let critic_norm = grad_norm(&self.critic_vars, &grads)?;
+        self.actor_opt
+            .step_scaled(&grads, clip_scale(actor_norm, c.grad_clip))?;
+        self.critic_opt
+            .step_scaled(&grads, clip_scale(critic_norm, c.grad_clip))?;
+        ema_update(&self.params, "slow_critic.", "critic.", c.slow_rate)?;
+        self.updates += 1;
+        let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+        Ok(AgentLosses {
+            actor: actor_loss.to_scalar()?,
+            critic: critic_loss.to_scalar()?,
+            entropy: (entropy.mul(&weights)?.sum_all()?.to_scalar::<f32>()? as f64 / weight_sum)
+                as f32,
+            return_mean: mean(&flat),
+            value_mean: mean(&values.concat()),
+            return_scale: scale,
+            actor_grad_norm: actor_norm,
+            critic_grad_norm: critic_norm,
+        })
+    }
+}

@@ -1,0 +1,211 @@
+//! The actor-critic: λ-returns against a hand-computed example, the percentile normaliser, the
+//! bounded normal against closed forms, and learning on a one-step bandit.
+
+use candle_core::{Device, Tensor};
+use dynadreamer_core::agent::actor::{standard_normal, ActionDist, Actor};
+use dynadreamer_core::agent::returns::{lambda_returns, quantile, ReturnNormaliser};
+use dynadreamer_core::agent::{Agent, AgentConfig, Rollout};
+use dynadreamer_core::nn::Params;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// Seeded standard-normal features (candle's own CPU generator is not seeded).
+fn normal(shape: (usize, usize), seed: u64) -> Tensor {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let v: Vec<f32> = (0..shape.0 * shape.1)
+        .map(|_| standard_normal(&mut rng) as f32)
+        .collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+fn close(a: f32, b: f32, tol: f32) -> bool {
+    (a - b).abs() <= tol
+}
+
+#[test]
+fn lambda_return_matches_a_hand_computed_example_with_a_termination() {
+    // r = (1, 2, 3), n = (1, 0, 1), V(s_1..s_3) = (10, 20, 30), γ = λ = 0.5:
+    // G_3 = 30; G_2 = 3 + 0.5·(0.5·30 + 0.5·30) = 18; G_1 = 2 (terminated); G_0 = 1 + 0.5·(0.5·10 + 0.5·2) = 4.
+    let rewards = vec![vec![1.0], vec![2.0], vec![3.0]];
+    let continues = vec![vec![1.0], vec![0.0], vec![1.0]];
+    let values = vec![vec![99.0], vec![10.0], vec![20.0], vec![30.0]];
+    let g = lambda_returns(&rewards, &continues, &values, 0.5, 0.5);
+    assert_eq!(g, vec![vec![4.0], vec![2.0], vec![18.0]]);
+    // λ = 0 is one-step TD, λ = 1 the discounted sum bootstrapped at the end.
+    let td = lambda_returns(&rewards, &continues, &values, 0.5, 0.0);
+    assert_eq!(
+        td,
+        vec![vec![1.0 + 0.5 * 10.0], vec![2.0], vec![3.0 + 0.5 * 30.0]]
+    );
+    let mc = lambda_returns(&rewards, &continues, &values, 0.5, 1.0);
+    assert_eq!(
+        mc,
+        vec![vec![1.0 + 0.5 * 2.0], vec![2.0], vec![3.0 + 0.5 * 30.0]]
+    );
+}
+
+#[test]
+fn quantiles_interpolate_and_the_normaliser_tracks_the_spread() {
+    let v: Vec<f32> = (0..=100).map(|i| i as f32).collect();
+    assert!(close(quantile(&v, 0.05), 5.0, 1e-5));
+    assert!(close(quantile(&v, 0.95), 95.0, 1e-5));
+    assert!(close(quantile(&[0.0, 10.0], 0.25), 2.5, 1e-6));
+    let mut n = ReturnNormaliser::new(0.99);
+    assert_eq!(n.scale(), 1.0);
+    n.update(&v);
+    assert!(close(n.scale(), 90.0, 1e-4));
+    // A second batch moves each percentile 1% of the way.
+    let w: Vec<f32> = v.iter().map(|x| x * 2.0).collect();
+    n.update(&w);
+    assert!(close(n.low.unwrap(), 0.99 * 5.0 + 0.01 * 10.0, 1e-4));
+    assert!(close(n.high.unwrap(), 0.99 * 95.0 + 0.01 * 190.0, 1e-3));
+    // A spread below 1 leaves advantages unscaled.
+    let mut small = ReturnNormaliser::new(0.99);
+    small.update(&[0.1, 0.2, 0.3]);
+    assert_eq!(small.scale(), 1.0);
+}
+
+#[test]
+fn bounded_normal_log_prob_entropy_and_samples_match_closed_forms() {
+    let dev = Device::Cpu;
+    let dist = ActionDist {
+        mean: Tensor::new(&[[0.2f32, -0.5]], &dev).unwrap(),
+        std: Tensor::new(&[[0.3f32, 0.8]], &dev).unwrap(),
+    };
+    let x = Tensor::new(&[[0.5f32, 0.1]], &dev).unwrap();
+    let lp = dist.log_prob(&x).unwrap().to_vec1::<f32>().unwrap()[0] as f64;
+    let ln_pdf = |x: f64, m: f64, s: f64| {
+        -0.5 * ((x - m) / s).powi(2) - s.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln()
+    };
+    let expected = ln_pdf(0.5, 0.2, 0.3) + ln_pdf(0.1, -0.5, 0.8);
+    assert!((lp - expected).abs() < 1e-5, "{lp} vs {expected}");
+    let h = dist.entropy().unwrap().to_vec1::<f32>().unwrap()[0] as f64;
+    let e = |s: f64| 0.5 * (2.0 * std::f64::consts::PI * std::f64::consts::E * s * s).ln();
+    assert!((h - (e(0.3) + e(0.8))).abs() < 1e-5);
+    // Sample moments from the seeded stream.
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let draws: Vec<f64> = (0..20_000).map(|_| standard_normal(&mut rng)).collect();
+    let mean = draws.iter().sum::<f64>() / draws.len() as f64;
+    let var = draws.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / draws.len() as f64;
+    assert!(
+        mean.abs() < 0.02 && (var - 1.0).abs() < 0.03,
+        "{mean} {var}"
+    );
+}
+
+#[test]
+fn actor_means_and_deviations_stay_in_their_bounds() {
+    let params = Params::seeded(5, &Device::Cpu);
+    let actor = Actor::new(&params, 4, 16, 1, 2, (0.1, 1.0)).unwrap();
+    let features = (normal((256, 4), 1) * 1e3).unwrap();
+    let d = actor.dist(&features).unwrap();
+    let mean = d.mean.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let std = d.std.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(mean.iter().all(|m| (-1.0..=1.0).contains(m)));
+    assert!(std.iter().all(|s| (0.1 - 1e-6..=1.0 + 1e-6).contains(s)));
+}
+
+/// A one-step bandit: reward −(a₀ − 0.5)² − (a₁ + 0.3)², episodes end after the action, so
+/// G = r. REINFORCE moves the mean action towards (0.5, −0.3) and the critic learns E[r].
+#[test]
+fn agent_learns_a_one_step_bandit() {
+    let dev = Device::Cpu;
+    let config = AgentConfig {
+        learning_rate: 3e-3,
+        ..AgentConfig::smoke()
+    };
+    let features_dim = 6;
+    let mut agent = Agent::new(Params::seeded(7, &dev), config, features_dim).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let batch = 64;
+    let features = normal((batch, features_dim), 2);
+    let target = [0.5f32, -0.3];
+    let distance = |agent: &Agent, rng: &mut ChaCha8Rng| {
+        let a = agent
+            .act(&features, rng, false)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        a.iter()
+            .map(|a| ((a[0] - target[0]).powi(2) + (a[1] - target[1]).powi(2)).sqrt())
+            .sum::<f32>()
+            / batch as f32
+    };
+    let before = distance(&agent, &mut rng);
+    let mut last = None;
+    for _ in 0..400 {
+        let sample = agent.act(&features, &mut rng, true).unwrap();
+        // `act` clips; the bandit scores the clipped action, REINFORCE the same sample.
+        let a = sample.to_vec2::<f32>().unwrap();
+        let r: Vec<f32> = a
+            .iter()
+            .map(|a| -(a[0] - target[0]).powi(2) - (a[1] - target[1]).powi(2))
+            .collect();
+        let rollout = Rollout {
+            features: vec![features.clone(), features.clone()],
+            samples: vec![sample],
+            rewards: vec![Tensor::from_vec(r, batch, &dev).unwrap()],
+            continues: vec![Tensor::zeros(batch, candle_core::DType::F32, &dev).unwrap()],
+            alive: vec![Tensor::ones(batch, candle_core::DType::F32, &dev).unwrap()],
+        };
+        last = Some(agent.update(&rollout).unwrap());
+    }
+    let after = distance(&agent, &mut rng);
+    eprintln!("bandit: mean action distance {before} → {after}, last update {last:?}");
+    assert!(
+        after < 0.15 && after < 0.5 * before,
+        "mean action distance {before} → {after}"
+    );
+    let l = last.unwrap();
+    // E[r] under the final policy is about −(σ₀² + σ₁² + bias²): the critic follows it.
+    assert!(
+        l.value_mean < 0.0 && l.value_mean > -0.6,
+        "value {}",
+        l.value_mean
+    );
+    assert!((l.value_mean - l.return_mean).abs() < 0.15, "{l:?}");
+    assert_eq!(agent.updates, 400);
+}
+
+#[test]
+fn slow_critic_starts_equal_and_follows_by_the_ema_rate() {
+    let dev = Device::Cpu;
+    let config = AgentConfig::smoke();
+    let mut agent = Agent::new(Params::seeded(9, &dev), config, 4).unwrap();
+    let name = "critic.l0.weight";
+    let get = |agent: &Agent, n: &str| {
+        agent.params.vars()[n]
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    assert_eq!(get(&agent, name), get(&agent, &format!("slow_{name}")));
+    let slow_before = get(&agent, &format!("slow_{name}"));
+    let batch = 8;
+    let f = normal((batch, 4), 3);
+    let rollout = Rollout {
+        features: vec![f.clone(), f.clone()],
+        samples: vec![Tensor::zeros((batch, 2), candle_core::DType::F32, &dev).unwrap()],
+        rewards: vec![Tensor::ones(batch, candle_core::DType::F32, &dev).unwrap()],
+        continues: vec![Tensor::ones(batch, candle_core::DType::F32, &dev).unwrap()],
+        alive: vec![Tensor::ones(batch, candle_core::DType::F32, &dev).unwrap()],
+    };
+    agent.update(&rollout).unwrap();
+    let (fast, slow) = (get(&agent, name), get(&agent, &format!("slow_{name}")));
+    for i in 0..fast.len() {
+        let expected = 0.98 * slow_before[i] + 0.02 * fast[i];
+        assert!(
+            close(slow[i], expected, 1e-6),
+            "{i}: {} vs {expected}",
+            slow[i]
+        );
+    }
+    // A rollout whose features do not cover s_H is refused.
+    let bad = Rollout {
+        features: vec![f.clone()],
+        ..rollout
+    };
+    assert!(agent.update(&bad).is_err());
+}
