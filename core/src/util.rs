@@ -11,6 +11,13 @@ pub fn unit(angle: f64) -> DVec2 {
 }
 
 /// A uniform sample from [lo, hi) built from the top 53 bits of one `u64`.
+/// A standard normal draw: Box–Muller on two uniforms of `rng` (libm, so identical in wasm).
+pub fn standard_normal(rng: &mut impl RngCore) -> f64 {
+    let u1 = uniform(rng, f64::MIN_POSITIVE, 1.0);
+    let u2 = uniform(rng, 0.0, 1.0);
+    libm::sqrt(-2.0 * libm::log(u1)) * libm::cos(std::f64::consts::TAU * u2)
+}
+
 pub fn uniform(rng: &mut impl RngCore, lo: f64, hi: f64) -> f64 {
     let unit = (rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
     lo + (hi - lo) * unit

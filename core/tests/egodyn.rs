@@ -424,3 +424,34 @@ fn dataset_and_weights_round_trip_and_truncation_is_an_error() {
         .unwrap();
     assert!(err.to_string().contains("encoder.gru"), "{err}");
 }
+
+#[test]
+fn replay_trim_drops_the_oldest_episodes_and_keeps_the_index() {
+    use dynadreamer_core::egodyn::data::{collect, Exploration};
+    use dynadreamer_core::sim::env::VehicleChoice;
+    let mut data = collect(
+        &VehicleChoice::TrainPool,
+        3,
+        21,
+        Exploration::default(),
+        Some(64),
+        |_| {},
+    )
+    .unwrap();
+    let lens: Vec<usize> = data.episodes.iter().map(|e| e.len).collect();
+    let third = data.episodes[2].clone();
+    let frame = 64 * 64 * 3;
+    let last_frame = data.frames[(third.start) * frame..(third.start + 1) * frame].to_vec();
+    data.trim(lens[2] + lens[1] - 1);
+    // Two episodes no longer fit: only the last one remains, moved to the front.
+    assert_eq!(data.episodes.len(), 1);
+    assert_eq!(data.len(), lens[2]);
+    assert_eq!(data.episodes[0].start, 0);
+    assert_eq!(data.episodes[0].theta, third.theta);
+    assert_eq!(data.frames.len(), lens[2] * frame);
+    assert_eq!(&data.frames[..frame], &last_frame[..]);
+    assert_eq!(data.episode(lens[2] - 1).len, lens[2]);
+    // A capacity above the size drops nothing.
+    data.trim(1_000_000);
+    assert_eq!(data.episodes.len(), 1);
+}

@@ -4,6 +4,7 @@
 pub mod egodyn_cmd;
 pub mod fleet_cmd;
 pub mod speed_cmd;
+pub mod train_cmd;
 pub mod wm_cmd;
 pub mod world_cmd;
 

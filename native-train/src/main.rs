@@ -65,6 +65,20 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Train an agent online (world model, ego-dynamics and actor-critic) into a run folder.
+    Train {
+        /// paper | cpu | smoke (the base before --config and --set)
+        #[arg(long, default_value = "cpu")]
+        preset: String,
+        /// A TOML config (every key; `config.toml` of a run folder is one).
+        #[arg(long)]
+        config: Option<std::path::PathBuf>,
+        /// Typed overrides, e.g. --set run.env_steps=20000 --set wm.variant=\"storm\".
+        #[arg(long = "set")]
+        sets: Vec<String>,
+        #[arg(long)]
+        out: std::path::PathBuf,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -345,6 +359,28 @@ fn main() -> Result<()> {
                     println!("  fast over candle: {x:.2}x per update");
                 }
             }
+        }
+        Command::Train {
+            preset,
+            config,
+            sets,
+            out,
+        } => {
+            use dynadreamer_train::train_cmd::{train, TrainConfig};
+            let base = match config {
+                Some(path) => TrainConfig::from_toml(&std::fs::read_to_string(&path)?)?,
+                None => TrainConfig::preset(&preset)?,
+            };
+            let config = base.with_overrides(&sets)?;
+            let started = std::time::Instant::now();
+            let summary = train(&config, &out, |done, total| {
+                if done % 500 == 0 || done == total {
+                    let elapsed = started.elapsed().as_secs_f64();
+                    let eta = elapsed / done as f64 * (total - done) as f64;
+                    eprintln!("train: {done}/{total} env steps, {elapsed:.0} s, ETA {eta:.0} s");
+                }
+            })?;
+            println!("{}", serde_json::to_string_pretty(&summary)?);
         }
         Command::Bench {
             what: BenchCommand::Conv { batch, reps, json },

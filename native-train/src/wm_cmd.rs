@@ -332,7 +332,7 @@ pub struct WmRunInfo {
 }
 
 /// Global-norm clip of world-model gradients (STORM / DreamerV3 use 1000 on their losses).
-const WM_GRAD_CLIP: f64 = 1000.0;
+pub const WM_GRAD_CLIP: f64 = 1000.0;
 
 /// Logged episodes as world-model training sequences, with ψ from a frozen ego-dynamics module.
 pub struct SequenceSampler<'a> {

@@ -8,7 +8,7 @@ use candle_core::{Result, Tensor, D};
 use rand_chacha::ChaCha8Rng;
 
 use crate::nn::{sigmoid, Activation, Mlp, Params};
-use crate::util::uniform;
+pub use crate::util::standard_normal;
 
 /// ln √(2π).
 const HALF_LN_TWO_PI: f64 = 0.918_938_533_204_672_8;
@@ -56,13 +56,6 @@ impl Actor {
         let std = sigmoid(&raw_std)?.affine(self.max_std - self.min_std, self.min_std)?;
         Ok(ActionDist { mean, std })
     }
-}
-
-/// A standard normal draw (Box–Muller on two uniforms of the seeded stream).
-pub fn standard_normal(rng: &mut ChaCha8Rng) -> f64 {
-    let u1 = uniform(rng, f64::MIN_POSITIVE, 1.0);
-    let u2 = uniform(rng, 0.0, 1.0);
-    libm::sqrt(-2.0 * libm::log(u1)) * libm::cos(std::f64::consts::TAU * u2)
 }
 
 impl ActionDist {

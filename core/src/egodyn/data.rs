@@ -15,7 +15,7 @@ use super::{ACTION_DIM, STATE_DIM, THETA_DIM};
 use crate::sim::env::{DrivingEnv, EnvConfig, EnvError, ResetOptions, Scenario, VehicleChoice};
 use crate::sim::expert::Expert;
 use crate::sim::task::EndEvent;
-use crate::util::uniform;
+use crate::util::standard_normal as normal;
 
 /// One episode's slice of the dataset.
 #[derive(Clone, Debug, PartialEq)]
@@ -65,13 +65,6 @@ impl Default for Exploration {
     }
 }
 
-/// A standard normal sample (Box-Muller from our own uniform stream).
-fn normal(rng: &mut ChaCha8Rng) -> f64 {
-    let u1 = uniform(rng, f64::MIN_POSITIVE, 1.0);
-    let u2 = uniform(rng, 0.0, 1.0);
-    libm::sqrt(-2.0 * libm::log(u1)) * libm::cos(std::f64::consts::TAU * u2)
-}
-
 /// Drives `episodes` episodes (seeds `seed`, `seed + 1`, …; even ones urban, odd ones highway)
 /// with the expert plus exploration noise, recording the BEV at `bev` pixels if given;
 /// `on_episode` sees each finished episode index.
@@ -106,7 +99,6 @@ pub fn collect(
         let (obs, info) = env.reset(seed + episode as u64, &options)?;
         let mut frame = obs.bev;
         let mut expert = Expert::new();
-        let start = data.states.len();
         let mut state = info.ego.to_array().map(|x| x as f32);
         let mut noise = [0.0f64; 2];
         loop {
@@ -118,33 +110,17 @@ pub fn collect(
                 (a.steer() + noise[1]).clamp(-1.0, 1.0),
             ];
             let step = env.step(action)?;
-            data.states.push(state);
-            data.actions.push(action.map(|x| x as f32));
-            data.rewards.push(step.reward as f32);
-            data.valid.push(1);
-            data.frames.append(&mut frame);
+            data.record_step(state, action.map(|x| x as f32), step.reward as f32, &frame);
             frame = step.obs.bev;
             state = step.info.ego.to_array().map(|x| x as f32);
             if let Some(end) = step.info.end {
-                data.states.push(state);
-                data.actions.push([0.0; ACTION_DIM]);
-                data.rewards.push(0.0);
-                data.valid.push(u8::from(end != EndEvent::Collision));
-                data.frames.append(&mut frame);
-                data.episodes.push(EpisodeInfo {
-                    start,
-                    len: data.states.len() - start,
-                    theta: super::theta_f32(&info.theta),
-                    terminated: end.terminated(),
-                    vehicle: info.vehicle.clone(),
-                    scenario: env.config.scenario.name().to_string(),
-                });
+                let scenario = env.config.scenario.name();
+                data.end_episode(state, &frame, end, &info.theta, &info.vehicle, scenario);
                 break;
             }
         }
         on_episode(episode);
     }
-    data.index();
     Ok(data)
 }
 
@@ -153,6 +129,86 @@ fn data_error(message: String) -> candle_core::Error {
 }
 
 impl Dataset {
+    /// An empty dataset recording `frame_size`² BEV frames (0: none), e.g. a replay buffer.
+    pub fn with_frames(frame_size: usize) -> Self {
+        Self {
+            frame_size,
+            ..Self::default()
+        }
+    }
+
+    /// Appends step i of the episode in progress: x_i, the action a_i executed from it, the
+    /// reward it earned and the BEV seen at x_i (ignored when the dataset holds no frames).
+    pub fn record_step(
+        &mut self,
+        state: [f32; STATE_DIM],
+        action: [f32; ACTION_DIM],
+        reward: f32,
+        frame: &[u8],
+    ) {
+        self.states.push(state);
+        self.actions.push(action);
+        self.rewards.push(reward);
+        self.valid.push(1);
+        if self.frame_size > 0 {
+            self.frames.extend_from_slice(frame);
+        }
+    }
+
+    /// Closes the episode in progress with its last state and BEV and how it ended; only
+    /// closed episodes are sampled.
+    pub fn end_episode(
+        &mut self,
+        state: [f32; STATE_DIM],
+        frame: &[u8],
+        end: EndEvent,
+        theta: &crate::sim::fleet::Theta,
+        vehicle: &str,
+        scenario: &str,
+    ) {
+        let start = self.episodes.last().map_or(0, |e| e.start + e.len);
+        self.record_step(state, [0.0; ACTION_DIM], 0.0, frame);
+        let last = self.valid.len() - 1;
+        self.valid[last] = u8::from(end != EndEvent::Collision);
+        self.episodes.push(EpisodeInfo {
+            start,
+            len: self.states.len() - start,
+            theta: super::theta_f32(theta),
+            terminated: end.terminated(),
+            vehicle: vehicle.to_string(),
+            scenario: scenario.to_string(),
+        });
+        let e = (self.episodes.len() - 1) as u32;
+        self.episode_of.resize(self.states.len(), e);
+    }
+
+    /// Drops the oldest closed episodes until at most `capacity` steps remain (a replay
+    /// buffer's capacity); an episode in progress is kept.
+    pub fn trim(&mut self, capacity: usize) {
+        let mut drop_episodes = 0;
+        let mut drop_steps = 0;
+        while drop_episodes < self.episodes.len() && self.states.len() - drop_steps > capacity {
+            drop_steps += self.episodes[drop_episodes].len;
+            drop_episodes += 1;
+        }
+        if drop_episodes == 0 {
+            return;
+        }
+        self.states.drain(..drop_steps);
+        self.actions.drain(..drop_steps);
+        self.rewards.drain(..drop_steps);
+        self.valid.drain(..drop_steps);
+        if self.frame_size > 0 {
+            let frame = self.frame_size * self.frame_size * 3;
+            self.frames.drain(..drop_steps * frame);
+        }
+        self.episodes.drain(..drop_episodes);
+        for e in &mut self.episodes {
+            e.start -= drop_steps;
+        }
+        self.index();
+    }
+
     fn index(&mut self) {
         self.episode_of = vec![0; self.states.len()];
         for (e, ep) in self.episodes.iter().enumerate() {
@@ -331,11 +387,11 @@ impl Dataset {
 
     /// Steps usable as rollout origins: valid, with at least one logged state after them.
     pub fn origins(&self) -> Vec<usize> {
-        (0..self.len())
-            .filter(|&i| {
-                let ep = self.episode(i);
-                self.valid[i] == 1 && i + 1 < ep.start + ep.len
-            })
+        // Closed episodes only: an episode still being recorded has no index yet.
+        self.episodes
+            .iter()
+            .flat_map(|ep| ep.start..ep.start + ep.len - 1)
+            .filter(|&i| self.valid[i] == 1)
             .collect()
     }
 

@@ -1,0 +1,495 @@
+//! `dynadreamer train`: the online loop of Algorithm `alg:dd-combined` (DESIGN.md §7). The
+//! agent drives the simulator through the world model (posterior of each real BEV, one token per
+//! step into the KV cache, ψ from the online identifier); finished episodes enter the replay;
+//! every `train_every` env steps the ego-dynamics module, the world model (Eq. `eq:dd-loss`, ψ
+//! through a stop-gradient) and the actor-critic (on imagination from the batch's first K_ctx
+//! steps) are updated. The run folder gets `config.toml` (the resolved config) and
+//! `metrics.jsonl`.
+
+use std::io::Write;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use dynadreamer_core::agent::{Agent, AgentConfig};
+use dynadreamer_core::egodyn::data::Dataset;
+use dynadreamer_core::egodyn::online::OnlineIdentifier;
+use dynadreamer_core::egodyn::train::Trainer;
+use dynadreamer_core::egodyn::{EgoDynConfig, EgoDynamics, Normaliser};
+use dynadreamer_core::nn::Params;
+use dynadreamer_core::optim::{clip_scale, grad_norm, Adam};
+use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario, VehicleChoice};
+use dynadreamer_core::util::standard_normal;
+use dynadreamer_core::wm::dist::{straight_through_sample, unimix_probs};
+use dynadreamer_core::wm::model::{WarmUp, WmConfig, WmVariant, WorldModel};
+use dynadreamer_core::wm::transformer::KvCache;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::wm_cmd::SequenceSampler;
+
+/// Everything a training run is: the loop's schedule and the three modules' configs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub run: RunConfig,
+    pub wm: WmConfig,
+    pub egodyn: EgoDynConfig,
+    pub agent: AgentConfig,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// `urban` or `highway`.
+    pub scenario: String,
+    pub seed: u64,
+    /// Env-step budget.
+    pub env_steps: usize,
+    /// Steps of random, temporally smooth actions before the first update.
+    pub warmup_steps: usize,
+    /// Env steps per update of the three modules (the train ratio's inverse).
+    pub train_every: usize,
+    pub replay_capacity: usize,
+    /// Warm-up context K_ctx and horizon H of imagination.
+    pub imagination_context: usize,
+    pub imagination_horizon: usize,
+    /// Updates between metric lines.
+    pub log_every: usize,
+}
+
+impl TrainConfig {
+    pub fn preset(name: &str) -> Result<Self> {
+        let (wm, egodyn, agent) = match name {
+            "paper" => (
+                WmConfig::paper(),
+                EgoDynConfig::paper(),
+                AgentConfig::paper(),
+            ),
+            "cpu" => (WmConfig::cpu(), EgoDynConfig::cpu(), AgentConfig::cpu()),
+            "smoke" => (
+                WmConfig::smoke(),
+                EgoDynConfig::smoke(),
+                AgentConfig::smoke(),
+            ),
+            other => bail!("unknown preset `{other}`; choose paper, cpu or smoke"),
+        };
+        let run = match name {
+            "smoke" => RunConfig {
+                scenario: "urban".into(),
+                seed: 0,
+                env_steps: 160,
+                warmup_steps: 96,
+                train_every: 16,
+                replay_capacity: 100_000,
+                imagination_context: 4,
+                imagination_horizon: 4,
+                log_every: 1,
+            },
+            _ => RunConfig {
+                scenario: "urban".into(),
+                seed: 0,
+                env_steps: if name == "paper" { 1_000_000 } else { 50_000 },
+                warmup_steps: 1024,
+                train_every: if name == "paper" { 1 } else { 4 },
+                replay_capacity: 100_000,
+                imagination_context: 8,
+                imagination_horizon: 16,
+                log_every: 10,
+            },
+        };
+        Ok(Self {
+            run,
+            wm,
+            egodyn,
+            agent,
+        })
+    }
+
+    pub fn to_toml(&self) -> Result<String> {
+        Ok(toml::to_string(self)?)
+    }
+
+    /// A config from TOML text; unknown keys are errors naming them.
+    pub fn from_toml(text: &str) -> Result<Self> {
+        toml::from_str(text).context("config")
+    }
+
+    /// Applies `key=value` overrides (`wm.layers=2`, `run.scenario="highway"`): the key must
+    /// exist and the value must have its type (an integer where a float is expected is fine).
+    pub fn with_overrides(&self, sets: &[String]) -> Result<Self> {
+        let mut root = toml::Value::try_from(self)?;
+        for set in sets {
+            let (key, raw) = set
+                .split_once('=')
+                .with_context(|| format!("`--set {set}`: expected key=value"))?;
+            let (key, raw) = (key.trim(), raw.trim());
+            let mut slot = &mut root;
+            for part in key.split('.') {
+                slot = slot
+                    .as_table_mut()
+                    .and_then(|t| t.get_mut(part))
+                    .with_context(|| format!("unknown config key `{key}`"))?;
+            }
+            let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+                .ok()
+                .and_then(|mut t| t.remove("v"))
+                .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+            let value = match (&*slot, parsed) {
+                (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
+                (old, new) if std::mem::discriminant(old) == std::mem::discriminant(&new) => new,
+                (old, _) => bail!(
+                    "config key `{key}` expects a {}, got `{raw}`",
+                    old.type_str()
+                ),
+            };
+            *slot = value;
+        }
+        root.try_into().context("config after --set")
+    }
+}
+
+/// The world model's ψ source and the agent's inputs for a variant.
+fn uses_psi(variant: WmVariant) -> bool {
+    variant != WmVariant::Storm
+}
+
+/// One env step's worth of acting state, reset at every episode start.
+struct Driver {
+    cache: KvCache,
+    /// Tokens (z, a, ψ) of the episode so far, for rebuilding a full cache.
+    tokens: Vec<(Tensor, Tensor, Option<Tensor>)>,
+    /// h of the last token, (1, width); zeros before the first.
+    hidden: Tensor,
+    identifier: OnlineIdentifier,
+    previous_action: [f32; 2],
+}
+
+impl Driver {
+    fn new(width: usize, device: &Device) -> Result<Self> {
+        Ok(Self {
+            cache: KvCache::new(),
+            tokens: Vec::new(),
+            hidden: Tensor::zeros((1, width), DType::F32, device)?,
+            identifier: OnlineIdentifier::new(),
+            previous_action: [0.0; 2],
+        })
+    }
+}
+
+impl Driver {
+    /// Feeds the token (z_t, a_t, ψ_t), each (1, 1, ·); a full cache restarts from the most
+    /// recent half of the episode's tokens in one parallel pass.
+    fn advance(
+        &mut self,
+        wm: &WorldModel,
+        z: Tensor,
+        a: Tensor,
+        psi: Option<Tensor>,
+    ) -> Result<()> {
+        self.tokens.push((z.clone(), a.clone(), psi.clone()));
+        let limit = wm.config.seq_len;
+        let (zs, acts, psis) = if self.cache.len() + 1 > limit {
+            self.cache = KvCache::new();
+            let recent = &self.tokens[self.tokens.len() - limit / 2..];
+            let zs: Vec<Tensor> = recent.iter().map(|t| t.0.clone()).collect();
+            let acts: Vec<Tensor> = recent.iter().map(|t| t.1.clone()).collect();
+            let psis: Option<Vec<Tensor>> = recent.iter().map(|t| t.2.clone()).collect();
+            (
+                Tensor::cat(&zs, 1)?,
+                Tensor::cat(&acts, 1)?,
+                psis.map(|p| Tensor::cat(&p, 1)).transpose()?,
+            )
+        } else {
+            (z, a, psi)
+        };
+        let tokens = wm.embed(&zs, &acts, psis.as_ref())?;
+        let h = wm.sequence(&tokens, psis.as_ref(), &mut self.cache)?;
+        let last = h.dim(1)? - 1;
+        self.hidden = h.narrow(1, last, 1)?.squeeze(1)?.detach();
+        Ok(())
+    }
+}
+
+/// What the loop reports at the end.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainSummary {
+    pub env_steps: usize,
+    pub updates: usize,
+    pub episodes: usize,
+    pub seconds: f64,
+    pub env_steps_per_sec: f64,
+    /// Seconds acting in the simulator (world-model inference included), in world-model and
+    /// ego-dynamics updates, and in agent updates.
+    pub seconds_env: f64,
+    pub seconds_wm: f64,
+    pub seconds_agent: f64,
+    pub mean_return_last_10: f64,
+}
+
+/// Runs `config` and writes the run folder `out`.
+pub fn train(
+    config: &TrainConfig,
+    out: &Path,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<TrainSummary> {
+    let rc = &config.run;
+    let scenario = Scenario::parse(&rc.scenario).map_err(anyhow::Error::msg)?;
+    if rc.imagination_context > config.wm.seq_len {
+        bail!(
+            "run.imagination_context {} exceeds wm.seq_len {}",
+            rc.imagination_context,
+            config.wm.seq_len
+        );
+    }
+    std::fs::create_dir_all(out)?;
+    std::fs::write(out.join("config.toml"), config.to_toml()?)?;
+    let mut log = std::fs::File::create(out.join("metrics.jsonl"))?;
+    let device = Device::Cpu;
+    let image = config.wm.tokenizer.image;
+    let mut env_config = EnvConfig::new(scenario);
+    env_config.render = true;
+    env_config.bev_size = image;
+    let mut env = DrivingEnv::new(env_config)?;
+    let options = ResetOptions {
+        vehicle: VehicleChoice::TrainPool,
+        randomise: true,
+    };
+    let wm_params = Params::seeded(rc.seed, &device);
+    let wm = WorldModel::new(&wm_params, config.wm.clone())?;
+    let wm_vars: Vec<_> = wm_params.vars().into_values().collect();
+    let mut wm_opt = Adam::new(wm_vars.clone(), config.wm.learning_rate)?;
+    let inputs = config.wm.tokenizer.latent() + config.wm.width;
+    let mut agent = Agent::new(
+        Params::seeded(rc.seed ^ 0xa6e7, &device),
+        config.agent.clone(),
+        inputs,
+    )?;
+    let mut replay = Dataset::with_frames(image);
+    let mut ego: Option<Trainer> = None;
+    let mut rng = ChaCha8Rng::seed_from_u64(rc.seed ^ 0x7a11);
+    let mut wm_rng = ChaCha8Rng::seed_from_u64(rc.seed ^ 0x3a7);
+    let mut actor_rng = ChaCha8Rng::seed_from_u64(rc.seed ^ 0xac70);
+    // Ornstein-Uhlenbeck warm-up actions: correlated over about a second.
+    let keep = (-0.1f64 / 1.0).exp();
+    let mut noise = [0.0f64; 2];
+    let started = Instant::now();
+    let (mut seconds_env, mut seconds_wm, mut seconds_agent) = (0.0, 0.0, 0.0);
+    let mut returns: Vec<f64> = Vec::new();
+    let mut updates = 0usize;
+    let mut episode = 0u64;
+    let (mut obs, mut info) = env.reset(rc.seed, &options)?;
+    let mut driver = Driver::new(config.wm.width, &device)?;
+    let mut episode_return = 0.0f64;
+    let mut state = info.ego.to_array().map(|x| x as f32);
+    for step in 0..rc.env_steps {
+        let t_env = Instant::now();
+        // Random, temporally smooth actions until the first update; then the agent drives
+        // through the world model: ψ_t of x_t, z_t of the BEV, a_t from [z_t, h_{t−1}], and the
+        // token (z_t, a_t, ψ_t) advances h.
+        let action: [f32; 2] = if updates == 0 {
+            let drive = (1.0 - keep * keep).sqrt();
+            noise[0] = keep * noise[0] + drive * 0.6 * standard_normal(&mut rng);
+            noise[1] = keep * noise[1] + drive * 0.4 * standard_normal(&mut rng);
+            [
+                (0.3 + noise[0]).clamp(-1.0, 1.0) as f32,
+                noise[1].clamp(-1.0, 1.0) as f32,
+            ]
+        } else {
+            let psi = match &ego {
+                Some(trainer) => {
+                    let id =
+                        driver
+                            .identifier
+                            .push(&trainer.model, state, driver.previous_action)?;
+                    Some(Tensor::from_vec(
+                        id.psi,
+                        (1, 1, config.wm.context),
+                        &device,
+                    )?)
+                }
+                None => None,
+            };
+            let frame = Tensor::from_vec(
+                obs.bev
+                    .iter()
+                    .map(|&p| p as f32 / 255.0)
+                    .collect::<Vec<f32>>(),
+                (1, image, image, 3),
+                &device,
+            )?
+            .permute((0, 3, 1, 2))?;
+            let posterior = unimix_probs(&wm.tokenizer.encode(&frame)?, config.wm.unimix)?;
+            let z = straight_through_sample(&posterior, &mut wm_rng)?
+                .reshape((1, config.wm.tokenizer.latent()))?
+                .detach();
+            let features = Tensor::cat(&[&z, &driver.hidden], 1)?;
+            let a = agent
+                .act(&features, &mut actor_rng, true)?
+                .to_vec2::<f32>()?;
+            let action = [a[0][0], a[0][1]];
+            driver.advance(
+                &wm,
+                z.unsqueeze(1)?,
+                Tensor::from_slice(&action, (1, 1, 2), &device)?,
+                psi,
+            )?;
+            action
+        };
+        let result = env.step([action[0] as f64, action[1] as f64])?;
+        replay.record_step(state, action, result.reward as f32, &obs.bev);
+        episode_return += result.reward;
+        driver.previous_action = action;
+        obs = result.obs;
+        state = result.info.ego.to_array().map(|x| x as f32);
+        if let Some(end) = result.info.end {
+            replay.end_episode(
+                state,
+                &obs.bev,
+                end,
+                &info.theta,
+                &info.vehicle,
+                scenario.name(),
+            );
+            replay.trim(rc.replay_capacity);
+            writeln!(
+                log,
+                "{}",
+                serde_json::json!({
+                    "env_steps": step + 1, "episode_return": episode_return,
+                    "episode_length": result.info.step, "end": format!("{end:?}").to_lowercase(),
+                    "success": end == dynadreamer_core::sim::task::EndEvent::Arrival,
+                    "vehicle": info.vehicle,
+                })
+            )?;
+            returns.push(episode_return);
+            episode += 1;
+            (obs, info) = env.reset(rc.seed + episode, &options)?;
+            state = info.ego.to_array().map(|x| x as f32);
+            driver = Driver::new(config.wm.width, &device)?;
+            episode_return = 0.0;
+        }
+        seconds_env += t_env.elapsed().as_secs_f64();
+        progress(step + 1, rc.env_steps);
+
+        let ready = step + 1 >= rc.warmup_steps
+            && replay.episodes.iter().any(|e| e.len >= config.wm.seq_len);
+        if !ready || !(step + 1).is_multiple_of(rc.train_every) {
+            continue;
+        }
+        let t_wm = Instant::now();
+        if ego.is_none() && uses_psi(config.wm.variant) {
+            let norm = Normaliser::from_fleet(replay.state_scale());
+            let egodyn_config = EgoDynConfig {
+                updates: (rc.env_steps - step) / rc.train_every + 1,
+                seed: rc.seed,
+                ..config.egodyn.clone()
+            };
+            ego = Some(Trainer::new(
+                EgoDynamics::new(egodyn_config, norm, &device)?,
+                &replay,
+            )?);
+        }
+        let ego_losses = match ego.as_mut() {
+            Some(trainer) => Some(trainer.update(&replay)?),
+            None => None,
+        };
+        let model = ego.as_ref().map(|t| &t.model);
+        let sampler = SequenceSampler::new(
+            &replay,
+            &config.wm,
+            model.filter(|_| uses_psi(config.wm.variant)),
+        )?;
+        let starts = sampler.random_starts(config.wm.batch, &mut rng);
+        let batch = sampler.batch(&starts, &config.wm, &device)?;
+        let l = wm.losses(&batch, &mut wm_rng)?;
+        let grads = l.total.backward()?;
+        let wm_norm = grad_norm(&wm_vars, &grads)?;
+        wm_opt.step_scaled(&grads, clip_scale(wm_norm, crate::wm_cmd::WM_GRAD_CLIP))?;
+        seconds_wm += t_wm.elapsed().as_secs_f64();
+
+        let t_agent = Instant::now();
+        let k_ctx = rc.imagination_context;
+        let (frames, actions, psi) = batch.prefix(k_ctx)?;
+        let rollout = match (&ego, uses_psi(config.wm.variant)) {
+            (Some(trainer), true) => {
+                let e = &trainer.model;
+                let k = e.config.window;
+                let (mut ws, mut wa) = (Vec::new(), Vec::new());
+                for &s in &starts {
+                    replay.window_into(s + k_ctx - 1, k, &mut ws, &mut wa);
+                }
+                let b = starts.len();
+                let mut ctx = e.imagination_start(
+                    &Tensor::from_vec(ws, (b, k, 6), &device)?,
+                    &Tensor::from_vec(wa, (b, k, 2), &device)?,
+                )?;
+                agent.imagine(
+                    &wm,
+                    WarmUp {
+                        frames: &frames,
+                        actions: &actions,
+                        psi: psi.as_ref(),
+                    },
+                    rc.imagination_horizon,
+                    &mut wm_rng,
+                    &mut actor_rng,
+                    |_p, a, alive| {
+                        ctx = e.imagine_step(&ctx, a, Some(alive))?;
+                        Ok(ctx.psi.clone())
+                    },
+                )?
+            }
+            _ => agent.imagine(
+                &wm,
+                WarmUp {
+                    frames: &frames,
+                    actions: &actions,
+                    psi: None,
+                },
+                rc.imagination_horizon,
+                &mut wm_rng,
+                &mut actor_rng,
+                |p, _, _| Ok(p.clone()),
+            )?,
+        };
+        let agent_losses = agent.update(&rollout)?;
+        seconds_agent += t_agent.elapsed().as_secs_f64();
+        updates += 1;
+        if updates.is_multiple_of(rc.log_every.max(1)) {
+            let scalar = |t: &Tensor| t.to_scalar::<f32>();
+            writeln!(
+                log,
+                "{}",
+                serde_json::json!({
+                    "env_steps": step + 1, "updates": updates,
+                    "wm": {
+                        "total": scalar(&l.total)?, "reconstruction": scalar(&l.reconstruction)?,
+                        "reward": scalar(&l.reward)?, "continuation": scalar(&l.continuation)?,
+                        "dynamics": scalar(&l.dynamics)?, "representation": scalar(&l.representation)?,
+                        "kl": scalar(&l.kl)?, "grad_norm": wm_norm,
+                    },
+                    "egodyn": ego_losses.map(|e| serde_json::json!({"total": e.total, "aux": e.aux, "param": e.param, "grad_norm": e.grad_norm})),
+                    "agent": agent_losses,
+                    "env_steps_per_sec": (step + 1) as f64 / started.elapsed().as_secs_f64(),
+                    "seconds": {"env": seconds_env, "wm": seconds_wm, "agent": seconds_agent},
+                })
+            )?;
+        }
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    let tail = &returns[returns.len().saturating_sub(10)..];
+    Ok(TrainSummary {
+        env_steps: rc.env_steps,
+        updates,
+        episodes: returns.len(),
+        seconds,
+        env_steps_per_sec: rc.env_steps as f64 / seconds,
+        seconds_env,
+        seconds_wm,
+        seconds_agent,
+        mean_return_last_10: tail.iter().sum::<f64>() / tail.len().max(1) as f64,
+    })
+}
