@@ -27,6 +27,42 @@ pub struct AdamState {
     pub second: Vec<Vec<f32>>,
 }
 
+impl AdamState {
+    /// The moments as named tensors `{prefix}.first.{i}` / `{prefix}.second.{i}` (checkpoints);
+    /// the step count goes with the caller's metadata.
+    pub fn to_tensors(&self, prefix: &str) -> Result<Vec<(String, Tensor)>> {
+        let mut out = Vec::new();
+        for (kind, moments) in [("first", &self.first), ("second", &self.second)] {
+            for (i, m) in moments.iter().enumerate() {
+                let t = Tensor::from_slice(m, m.len(), &candle_core::Device::Cpu)?;
+                out.push((format!("{prefix}.{kind}.{i}"), t));
+            }
+        }
+        Ok(out)
+    }
+
+    /// The inverse of `to_tensors` for `count` parameters; a missing tensor is an error naming it.
+    pub fn from_tensors(
+        tensors: &std::collections::HashMap<String, Tensor>,
+        prefix: &str,
+        count: usize,
+        step: usize,
+    ) -> Result<Self> {
+        let read = |kind: &str| -> Result<Vec<Vec<f32>>> {
+            (0..count)
+                .map(|i| {
+                    crate::nn::weight_named(tensors, &format!("{prefix}.{kind}.{i}"))?.to_vec1()
+                })
+                .collect()
+        };
+        Ok(Self {
+            step,
+            first: read("first")?,
+            second: read("second")?,
+        })
+    }
+}
+
 pub struct Adam {
     vars: Vec<Var>,
     state: AdamState,

@@ -78,6 +78,10 @@ enum Command {
         sets: Vec<String>,
         #[arg(long)]
         out: std::path::PathBuf,
+        /// Continue the run in --out from its last checkpoint, with its saved config.toml
+        /// (plus any --set, e.g. a larger run.env_steps).
+        #[arg(long)]
+        resume: bool,
     },
     /// Benchmarks.
     Bench {
@@ -365,19 +369,30 @@ fn main() -> Result<()> {
             config,
             sets,
             out,
+            resume,
         } => {
             use dynadreamer_train::train_cmd::{train, TrainConfig};
+            let saved = out.join("config.toml");
             let base = match config {
                 Some(path) => TrainConfig::from_toml(&std::fs::read_to_string(&path)?)?,
+                None if resume && saved.exists() => {
+                    TrainConfig::from_toml(&std::fs::read_to_string(&saved)?)?
+                }
                 None => TrainConfig::preset(&preset)?,
             };
             let config = base.with_overrides(&sets)?;
             let started = std::time::Instant::now();
-            let summary = train(&config, &out, |done, total| {
+            let mut first = None;
+            let summary = train(&config, &out, resume, |done, total| {
+                let from = *first.get_or_insert(done - 1);
                 if done % 500 == 0 || done == total {
                     let elapsed = started.elapsed().as_secs_f64();
-                    let eta = elapsed / done as f64 * (total - done) as f64;
-                    eprintln!("train: {done}/{total} env steps, {elapsed:.0} s, ETA {eta:.0} s");
+                    let rate = (done - from) as f64 / elapsed.max(1e-9);
+                    let eta = (total - done) as f64 / rate.max(1e-9);
+                    eprintln!(
+                        "train: {done}/{total} env steps, {elapsed:.0} s, {rate:.1} steps/s, ETA {:.1} h",
+                        eta / 3600.0
+                    );
                 }
             })?;
             println!("{}", serde_json::to_string_pretty(&summary)?);

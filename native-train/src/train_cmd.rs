@@ -58,6 +58,8 @@ pub struct RunConfig {
     pub imagination_horizon: usize,
     /// Updates between metric lines.
     pub log_every: usize,
+    /// Env steps between checkpoints (written at the next episode boundary).
+    pub checkpoint_every: usize,
 }
 
 impl TrainConfig {
@@ -87,6 +89,7 @@ impl TrainConfig {
                 imagination_context: 4,
                 imagination_horizon: 4,
                 log_every: 1,
+                checkpoint_every: 64,
             },
             _ => RunConfig {
                 scenario: "urban".into(),
@@ -98,6 +101,7 @@ impl TrainConfig {
                 imagination_context: 8,
                 imagination_horizon: 16,
                 log_every: 10,
+                checkpoint_every: 2_000,
             },
         };
         Ok(Self {
@@ -229,10 +233,172 @@ pub struct TrainSummary {
     pub mean_return_last_10: f64,
 }
 
-/// Runs `config` and writes the run folder `out`.
+/// Everything of a run that is not a weight, a moment or the replay: counters, streams, the
+/// return normaliser, time spent (`checkpoint/state.json`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct LoopState {
+    env_steps: usize,
+    updates: usize,
+    episode: u64,
+    returns: Vec<f64>,
+    noise: [f64; 2],
+    rng: ChaCha8Rng,
+    wm_rng: ChaCha8Rng,
+    actor_rng: ChaCha8Rng,
+    seconds: f64,
+    seconds_env: f64,
+    seconds_wm: f64,
+    seconds_agent: f64,
+    wm_adam_step: usize,
+    actor_adam_step: usize,
+    critic_adam_step: usize,
+    normaliser: dynadreamer_core::agent::returns::ReturnNormaliser,
+    agent_updates: usize,
+    /// The ego-dynamics trainer, once created: its config (with the scales it fixed), update
+    /// count, sampler stream and Adam step.
+    egodyn: Option<(EgoDynConfig, usize, ChaCha8Rng, usize)>,
+}
+
+fn write_safetensors(path: &Path, tensors: Vec<(String, Tensor)>) -> Result<()> {
+    let views: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, t)| (k.as_str(), t)).collect();
+    std::fs::write(path, safetensors::serialize(views, None)?)?;
+    Ok(())
+}
+
+fn read_safetensors(path: &Path) -> Result<std::collections::HashMap<String, Tensor>> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+        .with_context(|| format!("{} is truncated or not safetensors", path.display()))
+}
+
+/// Sets every parameter of `params` from `tensors` (same names and shapes).
+fn load_into(params: &Params, tensors: &std::collections::HashMap<String, Tensor>) -> Result<()> {
+    for (name, var) in params.vars() {
+        let t = dynadreamer_core::nn::weight_named(tensors, &name)?;
+        if t.dims() != var.dims() {
+            bail!(
+                "checkpoint: `{name}` has shape {:?}, the model needs {:?}",
+                t.dims(),
+                var.dims()
+            );
+        }
+        var.set(t)?;
+    }
+    Ok(())
+}
+
+/// The modules a checkpoint saves.
+struct Modules<'a> {
+    wm_params: &'a Params,
+    wm_opt: &'a Adam,
+    agent: &'a Agent,
+    ego: Option<&'a Trainer>,
+    replay: &'a Dataset,
+}
+
+/// Writes `out/checkpoint` atomically: into `checkpoint.tmp`, then renamed over the old one.
+fn save_checkpoint(out: &Path, state: &LoopState, m: Modules<'_>) -> Result<()> {
+    let tmp = out.join("checkpoint.tmp");
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp)?;
+    let mut optim = m.wm_opt.state().to_tensors("wm")?;
+    let [actor, critic] = m.agent.optimiser_states();
+    optim.extend(actor.to_tensors("actor")?);
+    optim.extend(critic.to_tensors("critic")?);
+    if let Some(trainer) = m.ego {
+        optim.extend(trainer.state().0.to_tensors("egodyn")?);
+        std::fs::write(
+            tmp.join("egodyn.safetensors"),
+            trainer.model.to_safetensors()?,
+        )?;
+    }
+    write_safetensors(&tmp.join("optim.safetensors"), optim)?;
+    std::fs::write(
+        tmp.join("wm.safetensors"),
+        m.wm_params.to_safetensors(Vec::new())?,
+    )?;
+    std::fs::write(
+        tmp.join("agent.safetensors"),
+        m.agent.params.to_safetensors(Vec::new())?,
+    )?;
+    std::fs::write(tmp.join("replay.safetensors"), m.replay.to_safetensors()?)?;
+    // The state goes last: a checkpoint without it is incomplete and never used.
+    std::fs::write(tmp.join("state.json"), serde_json::to_vec(state)?)?;
+    // The previous checkpoint stays as `checkpoint.prev`, the fallback for a damaged newest.
+    let dir = out.join("checkpoint");
+    let prev = out.join("checkpoint.prev");
+    if dir.exists() {
+        let _ = std::fs::remove_dir_all(&prev);
+        std::fs::rename(&dir, &prev)?;
+    }
+    std::fs::rename(&tmp, &dir)?;
+    Ok(())
+}
+
+/// A checkpoint read and parsed in full before anything is applied.
+struct Restored {
+    state: LoopState,
+    wm: std::collections::HashMap<String, Tensor>,
+    agent: std::collections::HashMap<String, Tensor>,
+    optim: std::collections::HashMap<String, Tensor>,
+    replay: Dataset,
+    egodyn: Option<Vec<u8>>,
+}
+
+fn read_checkpoint(dir: &Path) -> Result<Restored> {
+    let state_path = dir.join("state.json");
+    let state: LoopState = serde_json::from_slice(&std::fs::read(&state_path)?)
+        .with_context(|| format!("{}: truncated or invalid", state_path.display()))?;
+    let replay_path = dir.join("replay.safetensors");
+    let replay = Dataset::from_safetensors(&std::fs::read(&replay_path)?)
+        .with_context(|| format!("{}", replay_path.display()))?;
+    let egodyn = match state.egodyn {
+        Some(_) => Some(std::fs::read(dir.join("egodyn.safetensors"))?),
+        None => None,
+    };
+    Ok(Restored {
+        wm: read_safetensors(&dir.join("wm.safetensors"))?,
+        agent: read_safetensors(&dir.join("agent.safetensors"))?,
+        optim: read_safetensors(&dir.join("optim.safetensors"))?,
+        state,
+        replay,
+        egodyn,
+    })
+}
+
+/// The newest readable checkpoint of `out`: `checkpoint`, else `checkpoint.prev` (a damaged
+/// newest one is reported on stderr and skipped); None when `out` has neither.
+fn latest_checkpoint(out: &Path) -> Result<Option<Restored>> {
+    let mut failure: Option<anyhow::Error> = None;
+    for name in ["checkpoint", "checkpoint.prev"] {
+        let dir = out.join(name);
+        if !dir.exists() {
+            continue;
+        }
+        match read_checkpoint(&dir) {
+            Ok(r) => {
+                if let Some(e) = &failure {
+                    eprintln!("train: {e:#}; resuming from {} instead", dir.display());
+                }
+                return Ok(Some(r));
+            }
+            Err(e) => {
+                failure.get_or_insert(e);
+            }
+        }
+    }
+    match failure {
+        Some(e) => Err(e.context("no readable checkpoint")),
+        None => Ok(None),
+    }
+}
+
+/// Runs `config` and writes the run folder `out`; with `resume`, continues from the folder's
+/// last checkpoint (a fresh start when there is none).
 pub fn train(
     config: &TrainConfig,
     out: &Path,
+    resume: bool,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<TrainSummary> {
     let rc = &config.run;
@@ -246,7 +412,11 @@ pub fn train(
     }
     std::fs::create_dir_all(out)?;
     std::fs::write(out.join("config.toml"), config.to_toml()?)?;
-    let mut log = std::fs::File::create(out.join("metrics.jsonl"))?;
+    let checkpoint = if resume {
+        latest_checkpoint(out)?
+    } else {
+        None
+    };
     let device = Device::Cpu;
     let image = config.wm.tokenizer.image;
     let mut env_config = EnvConfig::new(scenario);
@@ -276,15 +446,76 @@ pub fn train(
     let keep = (-0.1f64 / 1.0).exp();
     let mut noise = [0.0f64; 2];
     let started = Instant::now();
+    let mut seconds_before = 0.0;
     let (mut seconds_env, mut seconds_wm, mut seconds_agent) = (0.0, 0.0, 0.0);
     let mut returns: Vec<f64> = Vec::new();
     let mut updates = 0usize;
     let mut episode = 0u64;
-    let (mut obs, mut info) = env.reset(rc.seed, &options)?;
+    let mut first_step = 0usize;
+    let resumed = checkpoint.is_some();
+    if let Some(r) = checkpoint {
+        let s = r.state;
+        load_into(&wm_params, &r.wm)?;
+        load_into(&agent.params, &r.agent)?;
+        let optim = r.optim;
+        use dynadreamer_core::optim::AdamState;
+        wm_opt.load_state(AdamState::from_tensors(
+            &optim,
+            "wm",
+            wm_vars.len(),
+            s.wm_adam_step,
+        )?)?;
+        let [a, c] = agent.optimiser_states().map(|st| st.first.len());
+        agent.load_optimiser_states([
+            AdamState::from_tensors(&optim, "actor", a, s.actor_adam_step)?,
+            AdamState::from_tensors(&optim, "critic", c, s.critic_adam_step)?,
+        ])?;
+        agent.normaliser = s.normaliser.clone();
+        agent.updates = s.agent_updates;
+        replay = r.replay;
+        if let (Some((ego_config, ego_updates, ego_rng, ego_step)), Some(bytes)) =
+            (s.egodyn.clone(), r.egodyn)
+        {
+            let model = EgoDynamics::from_safetensors(ego_config, &bytes, &device)?;
+            let mut trainer = Trainer::new(model, &replay)?;
+            let count = trainer.model.vars().len();
+            trainer.restore(
+                AdamState::from_tensors(&optim, "egodyn", count, ego_step)?,
+                ego_rng,
+                ego_updates,
+            )?;
+            ego = Some(trainer);
+        }
+        (rng, wm_rng, actor_rng, noise) = (s.rng, s.wm_rng, s.actor_rng, s.noise);
+        (seconds_before, seconds_env, seconds_wm, seconds_agent) =
+            (s.seconds, s.seconds_env, s.seconds_wm, s.seconds_agent);
+        (returns, updates, episode, first_step) = (s.returns, s.updates, s.episode, s.env_steps);
+        // Metric lines written after this checkpoint by the killed process are dropped.
+        let kept: Vec<String> = std::fs::read_to_string(out.join("metrics.jsonl"))
+            .unwrap_or_default()
+            .lines()
+            .filter(|l| {
+                serde_json::from_str::<serde_json::Value>(l)
+                    .ok()
+                    .and_then(|v| v["env_steps"].as_u64())
+                    .is_some_and(|n| n as usize <= first_step)
+            })
+            .map(|l| format!("{l}\n"))
+            .collect();
+        std::fs::write(out.join("metrics.jsonl"), kept.concat())?;
+    }
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(resumed)
+        .write(true)
+        .truncate(!resumed)
+        .open(out.join("metrics.jsonl"))?;
+    let mut last_checkpoint = first_step;
+    let (mut obs, mut info) = env.reset(rc.seed + episode, &options)?;
     let mut driver = Driver::new(config.wm.width, &device)?;
     let mut episode_return = 0.0f64;
     let mut state = info.ego.to_array().map(|x| x as f32);
-    for step in 0..rc.env_steps {
+    for step in first_step..rc.env_steps {
         let t_env = Instant::now();
         // Random, temporally smooth actions until the first update; then the agent drives
         // through the world model: ψ_t of x_t, z_t of the BEV, a_t from [z_t, h_{t−1}], and the
@@ -376,110 +607,146 @@ pub fn train(
 
         let ready = step + 1 >= rc.warmup_steps
             && replay.episodes.iter().any(|e| e.len >= config.wm.seq_len);
-        if !ready || !(step + 1).is_multiple_of(rc.train_every) {
-            continue;
-        }
-        let t_wm = Instant::now();
-        if ego.is_none() && uses_psi(config.wm.variant) {
-            let norm = Normaliser::from_fleet(replay.state_scale());
-            let egodyn_config = EgoDynConfig {
-                updates: (rc.env_steps - step) / rc.train_every + 1,
-                seed: rc.seed,
-                ..config.egodyn.clone()
+        if ready && (step + 1).is_multiple_of(rc.train_every) {
+            let t_wm = Instant::now();
+            if ego.is_none() && uses_psi(config.wm.variant) {
+                let norm = Normaliser::from_fleet(replay.state_scale());
+                let egodyn_config = EgoDynConfig {
+                    updates: (rc.env_steps - step) / rc.train_every + 1,
+                    seed: rc.seed,
+                    ..config.egodyn.clone()
+                };
+                ego = Some(Trainer::new(
+                    EgoDynamics::new(egodyn_config, norm, &device)?,
+                    &replay,
+                )?);
+            }
+            let ego_losses = match ego.as_mut() {
+                Some(trainer) => Some(trainer.update(&replay)?),
+                None => None,
             };
-            ego = Some(Trainer::new(
-                EgoDynamics::new(egodyn_config, norm, &device)?,
+            let model = ego.as_ref().map(|t| &t.model);
+            let sampler = SequenceSampler::new(
                 &replay,
-            )?);
-        }
-        let ego_losses = match ego.as_mut() {
-            Some(trainer) => Some(trainer.update(&replay)?),
-            None => None,
-        };
-        let model = ego.as_ref().map(|t| &t.model);
-        let sampler = SequenceSampler::new(
-            &replay,
-            &config.wm,
-            model.filter(|_| uses_psi(config.wm.variant)),
-        )?;
-        let starts = sampler.random_starts(config.wm.batch, &mut rng);
-        let batch = sampler.batch(&starts, &config.wm, &device)?;
-        let l = wm.losses(&batch, &mut wm_rng)?;
-        let grads = l.total.backward()?;
-        let wm_norm = grad_norm(&wm_vars, &grads)?;
-        wm_opt.step_scaled(&grads, clip_scale(wm_norm, crate::wm_cmd::WM_GRAD_CLIP))?;
-        seconds_wm += t_wm.elapsed().as_secs_f64();
+                &config.wm,
+                model.filter(|_| uses_psi(config.wm.variant)),
+            )?;
+            let starts = sampler.random_starts(config.wm.batch, &mut rng);
+            let batch = sampler.batch(&starts, &config.wm, &device)?;
+            let l = wm.losses(&batch, &mut wm_rng)?;
+            let grads = l.total.backward()?;
+            let wm_norm = grad_norm(&wm_vars, &grads)?;
+            wm_opt.step_scaled(&grads, clip_scale(wm_norm, crate::wm_cmd::WM_GRAD_CLIP))?;
+            seconds_wm += t_wm.elapsed().as_secs_f64();
 
-        let t_agent = Instant::now();
-        let k_ctx = rc.imagination_context;
-        let (frames, actions, psi) = batch.prefix(k_ctx)?;
-        let rollout = match (&ego, uses_psi(config.wm.variant)) {
-            (Some(trainer), true) => {
-                let e = &trainer.model;
-                let k = e.config.window;
-                let (mut ws, mut wa) = (Vec::new(), Vec::new());
-                for &s in &starts {
-                    replay.window_into(s + k_ctx - 1, k, &mut ws, &mut wa);
+            let t_agent = Instant::now();
+            let k_ctx = rc.imagination_context;
+            let (frames, actions, psi) = batch.prefix(k_ctx)?;
+            let rollout = match (&ego, uses_psi(config.wm.variant)) {
+                (Some(trainer), true) => {
+                    let e = &trainer.model;
+                    let k = e.config.window;
+                    let (mut ws, mut wa) = (Vec::new(), Vec::new());
+                    for &s in &starts {
+                        replay.window_into(s + k_ctx - 1, k, &mut ws, &mut wa);
+                    }
+                    let b = starts.len();
+                    let mut ctx = e.imagination_start(
+                        &Tensor::from_vec(ws, (b, k, 6), &device)?,
+                        &Tensor::from_vec(wa, (b, k, 2), &device)?,
+                    )?;
+                    agent.imagine(
+                        &wm,
+                        WarmUp {
+                            frames: &frames,
+                            actions: &actions,
+                            psi: psi.as_ref(),
+                        },
+                        rc.imagination_horizon,
+                        &mut wm_rng,
+                        &mut actor_rng,
+                        |_p, a, alive| {
+                            ctx = e.imagine_step(&ctx, a, Some(alive))?;
+                            Ok(ctx.psi.clone())
+                        },
+                    )?
                 }
-                let b = starts.len();
-                let mut ctx = e.imagination_start(
-                    &Tensor::from_vec(ws, (b, k, 6), &device)?,
-                    &Tensor::from_vec(wa, (b, k, 2), &device)?,
-                )?;
-                agent.imagine(
+                _ => agent.imagine(
                     &wm,
                     WarmUp {
                         frames: &frames,
                         actions: &actions,
-                        psi: psi.as_ref(),
+                        psi: None,
                     },
                     rc.imagination_horizon,
                     &mut wm_rng,
                     &mut actor_rng,
-                    |_p, a, alive| {
-                        ctx = e.imagine_step(&ctx, a, Some(alive))?;
-                        Ok(ctx.psi.clone())
-                    },
-                )?
+                    |p, _, _| Ok(p.clone()),
+                )?,
+            };
+            let agent_losses = agent.update(&rollout)?;
+            seconds_agent += t_agent.elapsed().as_secs_f64();
+            updates += 1;
+            if updates.is_multiple_of(rc.log_every.max(1)) {
+                let scalar = |t: &Tensor| t.to_scalar::<f32>();
+                writeln!(
+                    log,
+                    "{}",
+                    serde_json::json!({
+                        "env_steps": step + 1, "updates": updates,
+                        "wm": {
+                            "total": scalar(&l.total)?, "reconstruction": scalar(&l.reconstruction)?,
+                            "reward": scalar(&l.reward)?, "continuation": scalar(&l.continuation)?,
+                            "dynamics": scalar(&l.dynamics)?, "representation": scalar(&l.representation)?,
+                            "kl": scalar(&l.kl)?, "grad_norm": wm_norm,
+                        },
+                        "egodyn": ego_losses.map(|e| serde_json::json!({"total": e.total, "aux": e.aux, "param": e.param, "grad_norm": e.grad_norm})),
+                        "agent": agent_losses,
+                        "env_steps_per_sec": (step + 1) as f64 / started.elapsed().as_secs_f64(),
+                        "seconds": {"env": seconds_env, "wm": seconds_wm, "agent": seconds_agent},
+                    })
+                )?;
             }
-            _ => agent.imagine(
-                &wm,
-                WarmUp {
-                    frames: &frames,
-                    actions: &actions,
-                    psi: None,
-                },
-                rc.imagination_horizon,
-                &mut wm_rng,
-                &mut actor_rng,
-                |p, _, _| Ok(p.clone()),
-            )?,
-        };
-        let agent_losses = agent.update(&rollout)?;
-        seconds_agent += t_agent.elapsed().as_secs_f64();
-        updates += 1;
-        if updates.is_multiple_of(rc.log_every.max(1)) {
-            let scalar = |t: &Tensor| t.to_scalar::<f32>();
-            writeln!(
-                log,
-                "{}",
-                serde_json::json!({
-                    "env_steps": step + 1, "updates": updates,
-                    "wm": {
-                        "total": scalar(&l.total)?, "reconstruction": scalar(&l.reconstruction)?,
-                        "reward": scalar(&l.reward)?, "continuation": scalar(&l.continuation)?,
-                        "dynamics": scalar(&l.dynamics)?, "representation": scalar(&l.representation)?,
-                        "kl": scalar(&l.kl)?, "grad_norm": wm_norm,
-                    },
-                    "egodyn": ego_losses.map(|e| serde_json::json!({"total": e.total, "aux": e.aux, "param": e.param, "grad_norm": e.grad_norm})),
-                    "agent": agent_losses,
-                    "env_steps_per_sec": (step + 1) as f64 / started.elapsed().as_secs_f64(),
-                    "seconds": {"env": seconds_env, "wm": seconds_wm, "agent": seconds_agent},
-                })
-            )?;
+        }
+        if step + 1 >= last_checkpoint + rc.checkpoint_every.max(1) || step + 1 == rc.env_steps {
+            // An episode in progress is not saved (the replay keeps closed episodes only):
+            // the resumed run starts the next episode, the steps spent stay counted.
+            let closed = replay.episodes.last().map_or(0, |e| e.start + e.len);
+            let state = LoopState {
+                env_steps: step + 1,
+                updates,
+                episode: episode + u64::from(replay.len() > closed),
+                returns: returns.clone(),
+                noise,
+                rng: rng.clone(),
+                wm_rng: wm_rng.clone(),
+                actor_rng: actor_rng.clone(),
+                seconds: seconds_before + started.elapsed().as_secs_f64(),
+                seconds_env,
+                seconds_wm,
+                seconds_agent,
+                wm_adam_step: wm_opt.state().step,
+                actor_adam_step: agent.optimiser_states()[0].step,
+                critic_adam_step: agent.optimiser_states()[1].step,
+                normaliser: agent.normaliser.clone(),
+                agent_updates: agent.updates,
+                egodyn: ego.as_ref().map(|t| {
+                    let (adam, stream) = t.state();
+                    (t.model.config.clone(), t.updates, stream.clone(), adam.step)
+                }),
+            };
+            let modules = Modules {
+                wm_params: &wm_params,
+                wm_opt: &wm_opt,
+                agent: &agent,
+                ego: ego.as_ref(),
+                replay: &replay,
+            };
+            save_checkpoint(out, &state, modules)?;
+            last_checkpoint = step + 1;
         }
     }
-    let seconds = started.elapsed().as_secs_f64();
+    let seconds = seconds_before + started.elapsed().as_secs_f64();
     let tail = &returns[returns.len().saturating_sub(10)..];
     Ok(TrainSummary {
         env_steps: rc.env_steps,

@@ -53,7 +53,7 @@ fn smoke_run_trains_all_three_modules_and_logs_them() {
     let dir = std::env::temp_dir().join(format!("dynadreamer-train-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let config = TrainConfig::preset("smoke").unwrap();
-    let summary = train(&config, &dir, |_, _| {}).unwrap();
+    let summary = train(&config, &dir, false, |_, _| {}).unwrap();
     assert_eq!(summary.env_steps, config.run.env_steps);
     assert!(summary.updates >= 1, "{summary:?}");
     let saved = std::fs::read_to_string(dir.join("config.toml")).unwrap();
@@ -74,4 +74,81 @@ fn smoke_run_trains_all_three_modules_and_logs_them() {
     assert!(update["agent"]["critic"].as_f64().unwrap().is_finite());
     assert!(lines.iter().any(|l| l.get("episode_return").is_some()));
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Kill at a checkpoint boundary and resume: counters, optimiser state, replay and the rest of
+/// the run continue; the resumed run ends where an uninterrupted one does. A checkpoint whose
+/// state file is missing or truncated is not used.
+#[test]
+fn killed_run_resumes_from_its_last_checkpoint() {
+    let root = std::env::temp_dir().join(format!("dynadreamer-resume-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let full = TrainConfig::preset("smoke").unwrap();
+    let whole = train(&full, &root.join("whole"), false, |_, _| {}).unwrap();
+    // "Killed" after 150 env steps (checkpoints every 64).
+    let short = full.with_overrides(&["run.env_steps=150".into()]).unwrap();
+    let dir = root.join("resumed");
+    train(&short, &dir, false, |_, _| {}).unwrap();
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("checkpoint/state.json")).unwrap()).unwrap();
+    let saved_steps = state["env_steps"].as_u64().unwrap() as usize;
+    assert!(saved_steps > 0 && saved_steps <= 150, "{saved_steps}");
+    assert!(state["wm_adam_step"].as_u64().unwrap() > 0);
+    let replay = std::fs::read(dir.join("checkpoint/replay.safetensors")).unwrap();
+    let replay = dynadreamer_core::egodyn::data::Dataset::from_safetensors(&replay).unwrap();
+    let closed = replay.episodes.iter().map(|e| e.len).sum::<usize>();
+    assert!(
+        replay.len() == closed && closed <= saved_steps && closed > 0,
+        "closed episodes only: {closed} of {saved_steps} steps"
+    );
+    let mut first_step = None;
+    let resumed = train(&full, &dir, true, |done, _| {
+        first_step.get_or_insert(done);
+    })
+    .unwrap();
+    assert_eq!(
+        first_step,
+        Some(saved_steps + 1),
+        "resumes right after the checkpoint"
+    );
+    assert_eq!(resumed.env_steps, whole.env_steps);
+    assert_eq!(resumed.updates, whole.updates, "update counter continues");
+    // No metric line is duplicated by the resume.
+    let steps: Vec<u64> = std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v.get("updates").is_some())
+        .map(|v| v["updates"].as_u64().unwrap())
+        .collect();
+    let mut sorted = steps.clone();
+    sorted.dedup();
+    assert_eq!(steps, sorted, "update lines strictly increase");
+    // A truncated newest checkpoint is reported and the previous one is used; with both
+    // damaged the resume is an error naming the file.
+    let prev: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("checkpoint.prev/state.json")).unwrap())
+            .unwrap();
+    let prev_steps = prev["env_steps"].as_u64().unwrap() as usize;
+    let truncate = |name: &str| {
+        let path = dir.join(name);
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+    };
+    truncate("checkpoint/replay.safetensors");
+    let mut first_step = None;
+    train(&full, &dir, true, |done, _| {
+        first_step.get_or_insert(done);
+    })
+    .unwrap();
+    assert_eq!(
+        first_step,
+        Some(prev_steps + 1),
+        "resumed from checkpoint.prev"
+    );
+    truncate("checkpoint/state.json");
+    truncate("checkpoint.prev/state.json");
+    let err = format!("{:#}", train(&full, &dir, true, |_, _| {}).unwrap_err());
+    assert!(err.contains("state.json"), "{err}");
+    let _ = std::fs::remove_dir_all(&root);
 }

@@ -172,6 +172,20 @@ impl Agent {
         })
     }
 
+    /// The actor's and the critic's optimiser states, for checkpoints.
+    pub fn optimiser_states(&self) -> [&crate::optim::AdamState; 2] {
+        [self.actor_opt.state(), self.critic_opt.state()]
+    }
+
+    /// Restores what `optimiser_states` returned.
+    pub fn load_optimiser_states(
+        &mut self,
+        [actor, critic]: [crate::optim::AdamState; 2],
+    ) -> Result<()> {
+        self.actor_opt.load_state(actor)?;
+        self.critic_opt.load_state(critic)
+    }
+
     /// An action for features (B, F): a clipped sample when exploring, else the mean.
     pub fn act(&self, features: &Tensor, rng: &mut ChaCha8Rng, explore: bool) -> Result<Tensor> {
         let dist = self.actor.dist(&features.detach())?;

@@ -43,6 +43,8 @@ pub struct Dataset {
     pub frames: Vec<u8>,
     pub episodes: Vec<EpisodeInfo>,
     episode_of: Vec<u32>,
+    /// Bumped whenever the set of closed episodes changes (a sampler's cue to re-index).
+    revision: u64,
 }
 
 /// Exploration noise of the collecting driver.
@@ -180,6 +182,7 @@ impl Dataset {
         });
         let e = (self.episodes.len() - 1) as u32;
         self.episode_of.resize(self.states.len(), e);
+        self.revision += 1;
     }
 
     /// Drops the oldest closed episodes until at most `capacity` steps remain (a replay
@@ -207,6 +210,12 @@ impl Dataset {
             e.start -= drop_steps;
         }
         self.index();
+        self.revision += 1;
+    }
+
+    /// Changes whenever closed episodes are added or dropped.
+    pub fn revision(&self) -> u64 {
+        self.revision
     }
 
     fn index(&mut self) {
@@ -234,14 +243,15 @@ impl Dataset {
     /// As safetensors bytes: tensors `state` (N, 6), `action` (N, 2), `reward` (N), `valid` (N),
     /// `episode` (E, 2) = (start, len), `theta` (E, 7), `terminated` (E), and `bev` (N, S, S, 3)
     /// u8 when frames were recorded; vehicles and scenarios as metadata.
+    /// Only closed episodes are written: an episode still being recorded is left out.
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
         let cpu = Device::Cpu;
-        let n = self.states.len();
+        let n = self.episodes.last().map_or(0, |ep| ep.start + ep.len);
         let e = self.episodes.len();
-        let state = Tensor::from_vec(self.states.concat(), (n, STATE_DIM), &cpu)?;
-        let action = Tensor::from_vec(self.actions.concat(), (n, ACTION_DIM), &cpu)?;
-        let valid = Tensor::from_vec(self.valid.clone(), n, &cpu)?;
-        let reward = Tensor::from_vec(self.rewards.clone(), n, &cpu)?;
+        let state = Tensor::from_vec(self.states[..n].concat(), (n, STATE_DIM), &cpu)?;
+        let action = Tensor::from_vec(self.actions[..n].concat(), (n, ACTION_DIM), &cpu)?;
+        let valid = Tensor::from_vec(self.valid[..n].to_vec(), n, &cpu)?;
+        let reward = Tensor::from_vec(self.rewards[..n].to_vec(), n, &cpu)?;
         let spans: Vec<i64> = self
             .episodes
             .iter()
@@ -276,7 +286,7 @@ impl Dataset {
             let s = self.frame_size;
             tensors.push((
                 "bev",
-                Tensor::from_vec(self.frames.clone(), (n, s, s, 3), &cpu)?,
+                Tensor::from_vec(self.frames[..n * s * s * 3].to_vec(), (n, s, s, 3), &cpu)?,
             ));
         }
         safetensors::serialize(tensors.iter().map(|(k, t)| (*k, t)), Some(metadata))
@@ -365,6 +375,7 @@ impl Dataset {
         if next != n {
             return Err(data_error(format!("episodes cover {next} of {n} steps")));
         }
+        let episodes_len = episodes.len();
         let mut data = Self {
             states: state
                 .iter()
@@ -380,6 +391,7 @@ impl Dataset {
             frames,
             episodes,
             episode_of: Vec::new(),
+            revision: episodes_len as u64,
         };
         data.index();
         Ok(data)

@@ -1,7 +1,7 @@
 //! Training of the ego-dynamics module on logged driving: Adam (no weight decay) on
 //! α_aux·L_aux + α_param·L_param with global-norm clipping, origins drawn from a seeded stream.
 
-use crate::optim::{clip_scale, grad_norm, Adam};
+use crate::optim::{clip_scale, grad_norm, Adam, AdamState};
 use candle_core::{Result, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -23,6 +23,8 @@ pub struct Trainer {
     optimiser: Adam,
     vars: Vec<Var>,
     origins: Vec<usize>,
+    /// The dataset revision `origins` were taken from.
+    origins_revision: u64,
     rng: ChaCha8Rng,
     pub updates: usize,
 }
@@ -43,9 +45,23 @@ impl Trainer {
             optimiser,
             vars,
             origins,
+            origins_revision: data.revision(),
             rng,
             updates: 0,
         })
+    }
+
+    /// The optimiser's moments and the batch sampler's stream, for checkpoints.
+    pub fn state(&self) -> (&AdamState, &ChaCha8Rng) {
+        (self.optimiser.state(), &self.rng)
+    }
+
+    /// Restores what `state` returned.
+    pub fn restore(&mut self, adam: AdamState, rng: ChaCha8Rng, updates: usize) -> Result<()> {
+        self.optimiser.load_state(adam)?;
+        self.rng = rng;
+        self.updates = updates;
+        Ok(())
     }
 
     /// One update on a fresh random batch; the learning rate follows a cosine decay to 10%
@@ -56,6 +72,11 @@ impl Trainer {
         let lr =
             c.learning_rate * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()));
         self.optimiser.set_learning_rate(lr);
+        // A growing replay adds episodes between updates (and a full one drops old ones).
+        if data.revision() != self.origins_revision {
+            self.origins = data.origins();
+            self.origins_revision = data.revision();
+        }
         let idx: Vec<usize> = (0..c.batch)
             .map(|_| self.origins[self.rng.random_range(0..self.origins.len())])
             .collect();
