@@ -306,7 +306,7 @@ fn identify(model: &EgoDynamics, data: &Dataset) -> Result<Vec<Vec<[f32; THETA_D
     Ok(out)
 }
 
-fn id_metrics(model: &EgoDynamics, data: &Dataset) -> Result<IdMetrics> {
+pub fn id_metrics(model: &EgoDynamics, data: &Dataset) -> Result<IdMetrics> {
     let thetas = identify(model, data)?;
     let mut per_episode = Vec::new();
     let mut per_param = [0.0f64; THETA_DIM];
@@ -351,7 +351,7 @@ fn id_metrics(model: &EgoDynamics, data: &Dataset) -> Result<IdMetrics> {
     })
 }
 
-fn horizon_mae(model: &EgoDynamics, data: &Dataset) -> Result<HorizonMae> {
+pub fn horizon_mae(model: &EgoDynamics, data: &Dataset) -> Result<HorizonMae> {
     let k = model.config.window;
     let horizon = 5;
     let scale = model.norm.state_scale;

@@ -2,6 +2,7 @@
 //! machine-readable result, so integration tests call the same code the binary runs.
 
 pub mod egodyn_cmd;
+pub mod eval_cmd;
 pub mod fleet_cmd;
 pub mod speed_cmd;
 pub mod train_cmd;

@@ -83,6 +83,21 @@ enum Command {
         #[arg(long)]
         resume: bool,
     },
+    /// Evaluate a trained run with the paper's protocol; writes DIR/eval.json.
+    Eval {
+        #[arg(long)]
+        run: std::path::PathBuf,
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        /// Comma-separated: S1 (training pool), S2 (Fusorosa), S3 (Microlino).
+        #[arg(long, default_value = "S1,S2,S3")]
+        conditions: String,
+        /// Seeds seed, seed + 1, … (disjoint from training's small seeds).
+        #[arg(long, default_value_t = 1_000_000)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -396,6 +411,35 @@ fn main() -> Result<()> {
                 }
             })?;
             println!("{}", serde_json::to_string_pretty(&summary)?);
+        }
+        Command::Eval {
+            run,
+            episodes,
+            conditions,
+            seed,
+            json,
+        } => {
+            let conditions: Vec<String> = conditions
+                .split(',')
+                .map(|c| c.trim().to_string())
+                .collect();
+            let r = dynadreamer_train::eval_cmd::eval_run(&run, episodes, &conditions, seed)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{} on {} after {} env steps, {episodes} episodes per condition",
+                    r.variant, r.scenario, r.env_steps
+                );
+                println!("| cond. | succ. | coll. | OOL | T.O. | reward | PSNR | KL | H5 MAE | θ̂ rel. err |");
+                println!("|---|---|---|---|---|---|---|---|---|---|");
+                for (name, m) in &r.conditions {
+                    println!(
+                        "| {name} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1} | {:.2} | {:.2} | {:.3} | {:.3} |",
+                        m.success, m.collision, m.out_of_lane, m.timeout, m.reward, m.psnr, m.kl, m.state_mae.h5, m.param_rel_err
+                    );
+                }
+            }
         }
         Command::Bench {
             what: BenchCommand::Conv { batch, reps, json },

@@ -160,8 +160,60 @@ fn uses_psi(variant: WmVariant) -> bool {
     variant != WmVariant::Storm
 }
 
-/// One env step's worth of acting state, reset at every episode start.
-struct Driver {
+/// The agent driving the car through the world model (Algorithm `alg:dd-combined`, acting):
+/// ψ_t of the real state x_t from the online identifier, z_t sampled from the posterior of the
+/// BEV, a_t from the actor on [z_t, h_{t−1}], and the token (z_t, a_t, ψ_t) into the KV cache.
+pub struct Pilot<'a> {
+    pub wm: &'a WorldModel,
+    pub agent: &'a Agent,
+    /// The ego-dynamics module, for variants whose world model reads ψ.
+    pub ego: Option<&'a EgoDynamics>,
+}
+
+impl Pilot<'_> {
+    /// a_t for the BEV `bev` (RGB u8) and ego state x_t; a sample when exploring, else the mean.
+    pub fn act(
+        &self,
+        driver: &mut Driver,
+        bev: &[u8],
+        state: [f32; 6],
+        explore: bool,
+        wm_rng: &mut ChaCha8Rng,
+        actor_rng: &mut ChaCha8Rng,
+    ) -> Result<[f32; 2]> {
+        let c = &self.wm.config;
+        let device = Device::Cpu;
+        let psi = match self.ego.filter(|_| uses_psi(c.variant)) {
+            Some(model) => {
+                let id = driver
+                    .identifier
+                    .push(model, state, driver.previous_action)?;
+                Some(Tensor::from_vec(id.psi, (1, 1, c.context), &device)?)
+            }
+            None => None,
+        };
+        let side = c.tokenizer.image;
+        let pixels: Vec<f32> = bev.iter().map(|&p| p as f32 / 255.0).collect();
+        let frame = Tensor::from_vec(pixels, (1, side, side, 3), &device)?.permute((0, 3, 1, 2))?;
+        let posterior = unimix_probs(&self.wm.tokenizer.encode(&frame)?, c.unimix)?;
+        let z = straight_through_sample(&posterior, wm_rng)?
+            .reshape((1, c.tokenizer.latent()))?
+            .detach();
+        let features = Tensor::cat(&[&z, &driver.hidden], 1)?;
+        let a = self
+            .agent
+            .act(&features, actor_rng, explore)?
+            .to_vec2::<f32>()?;
+        let action = [a[0][0], a[0][1]];
+        let a_t = Tensor::from_slice(&action, (1, 1, 2), &device)?;
+        driver.advance(self.wm, z.unsqueeze(1)?, a_t, psi)?;
+        driver.previous_action = action;
+        Ok(action)
+    }
+}
+
+/// One episode's acting state: KV cache, tokens, h, the identifier's window.
+pub struct Driver {
     cache: KvCache,
     /// Tokens (z, a, ψ) of the episode so far, for rebuilding a full cache.
     tokens: Vec<(Tensor, Tensor, Option<Tensor>)>,
@@ -172,7 +224,7 @@ struct Driver {
 }
 
 impl Driver {
-    fn new(width: usize, device: &Device) -> Result<Self> {
+    pub fn new(width: usize, device: &Device) -> Result<Self> {
         Ok(Self {
             cache: KvCache::new(),
             tokens: Vec::new(),
@@ -529,45 +581,20 @@ pub fn train(
                 noise[1].clamp(-1.0, 1.0) as f32,
             ]
         } else {
-            let psi = match &ego {
-                Some(trainer) => {
-                    let id =
-                        driver
-                            .identifier
-                            .push(&trainer.model, state, driver.previous_action)?;
-                    Some(Tensor::from_vec(
-                        id.psi,
-                        (1, 1, config.wm.context),
-                        &device,
-                    )?)
-                }
-                None => None,
+            let model = ego.as_ref().map(|t| &t.model);
+            let pilot = Pilot {
+                wm: &wm,
+                agent: &agent,
+                ego: model,
             };
-            let frame = Tensor::from_vec(
-                obs.bev
-                    .iter()
-                    .map(|&p| p as f32 / 255.0)
-                    .collect::<Vec<f32>>(),
-                (1, image, image, 3),
-                &device,
+            pilot.act(
+                &mut driver,
+                &obs.bev,
+                state,
+                true,
+                &mut wm_rng,
+                &mut actor_rng,
             )?
-            .permute((0, 3, 1, 2))?;
-            let posterior = unimix_probs(&wm.tokenizer.encode(&frame)?, config.wm.unimix)?;
-            let z = straight_through_sample(&posterior, &mut wm_rng)?
-                .reshape((1, config.wm.tokenizer.latent()))?
-                .detach();
-            let features = Tensor::cat(&[&z, &driver.hidden], 1)?;
-            let a = agent
-                .act(&features, &mut actor_rng, true)?
-                .to_vec2::<f32>()?;
-            let action = [a[0][0], a[0][1]];
-            driver.advance(
-                &wm,
-                z.unsqueeze(1)?,
-                Tensor::from_slice(&action, (1, 1, 2), &device)?,
-                psi,
-            )?;
-            action
         };
         let result = env.step([action[0] as f64, action[1] as f64])?;
         replay.record_step(state, action, result.reward as f32, &obs.bev);

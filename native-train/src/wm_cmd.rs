@@ -556,7 +556,7 @@ fn psnr(a: &Tensor, b: &Tensor) -> Result<f64> {
 const K_CTX: usize = 8;
 const HORIZONS: [usize; 4] = [1, 5, 10, 16];
 
-fn split_metrics(
+pub fn split_metrics(
     wm: &WorldModel,
     data: &dynadreamer_core::egodyn::data::Dataset,
     egodyn: Option<&dynadreamer_core::egodyn::EgoDynamics>,

@@ -73,6 +73,40 @@ fn smoke_run_trains_all_three_modules_and_logs_them() {
     assert!(update["wm"]["reconstruction"].as_f64().unwrap().is_finite());
     assert!(update["agent"]["critic"].as_f64().unwrap().is_finite());
     assert!(lines.iter().any(|l| l.get("episode_return").is_some()));
+    // The protocol on the run: rates of each condition sum to one, metrics are finite.
+    let report =
+        dynadreamer_train::eval_cmd::eval_run(&dir, 2, &["S1".into(), "S3".into()], 77).unwrap();
+    assert_eq!(report.conditions.len(), 2);
+    for (name, m) in &report.conditions {
+        let total = m.success + m.collision + m.out_of_lane + m.timeout;
+        assert!((total - 1.0).abs() < 1e-9, "{name}: rates sum to {total}");
+        for v in [m.reward, m.heading_error, m.speed, m.param_rel_err] {
+            assert!(v.is_finite(), "{name}: {m:?}");
+        }
+    }
+    let saved: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("eval.json")).unwrap()).unwrap();
+    for key in [
+        "success",
+        "collision",
+        "out_of_lane",
+        "timeout",
+        "reward",
+        "heading_error",
+        "lateral_deviation",
+        "jerk",
+        "speed",
+        "psnr",
+        "bev_mae",
+        "kl",
+        "state_mae",
+        "param_rel_err",
+        "param_log_mse",
+        "param_consistency",
+    ] {
+        assert!(saved["conditions"]["S1"].get(key).is_some(), "{key}");
+    }
+    assert!(dynadreamer_train::eval_cmd::eval_run(&dir, 1, &["S9".into()], 1).is_err());
     let _ = std::fs::remove_dir_all(&dir);
 }
 

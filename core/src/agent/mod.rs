@@ -136,6 +136,18 @@ fn vars_under(params: &Params, prefix: &str) -> Vec<candle_core::Var> {
 impl Agent {
     /// A fresh agent on `inputs` state features (|z| + |h|, plus |ψ| for VD-STORM).
     pub fn new(params: Params, config: AgentConfig, inputs: usize) -> Result<Self> {
+        let agent = Self::build(params, config, inputs)?;
+        // The slow copy starts as the critic.
+        ema_update(&agent.params, "slow_critic.", "critic.", 1.0)?;
+        Ok(agent)
+    }
+
+    /// An agent on loaded parameters (the slow critic keeps its saved weights).
+    pub fn from_loaded(params: Params, config: AgentConfig, inputs: usize) -> Result<Self> {
+        Self::build(params, config, inputs)
+    }
+
+    fn build(params: Params, config: AgentConfig, inputs: usize) -> Result<Self> {
         let c = &config;
         let actor = Actor::new(
             &params.pp("actor"),
@@ -153,8 +165,6 @@ impl Agent {
             c.layers,
             c.bins,
         )?;
-        // The slow copy starts as the critic.
-        ema_update(&params, "slow_critic.", "critic.", 1.0)?;
         let actor_vars = vars_under(&params, "actor.");
         let critic_vars = vars_under(&params, "critic.");
         Ok(Self {
