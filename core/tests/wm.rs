@@ -463,7 +463,7 @@ fn imagination_rolls_out_with_the_ego_dynamics_update_and_is_deterministic() {
         let out = wm
             .imagine(
                 dynadreamer_core::wm::model::WarmUp {
-                    frames: &frames,
+                    context: dynadreamer_core::wm::model::ContextInput::Frames(&frames),
                     actions: &actions,
                     psi: Some(&psi),
                 },
@@ -568,7 +568,7 @@ fn agent_imagines_in_the_world_model_and_updates_on_the_rollout() {
     let frames = bev_batch(64, b * k).reshape((b, k, 3, 64, 64)).unwrap();
     let actions = randn(&[b, k, 2], 50);
     let start = WarmUp {
-        frames: &frames,
+        context: dynadreamer_core::wm::model::ContextInput::Frames(&frames),
         actions: &actions,
         psi: None,
     };

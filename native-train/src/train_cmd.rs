@@ -22,7 +22,7 @@ use dynadreamer_core::optim::{clip_scale, grad_norm, Adam};
 use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario, VehicleChoice};
 use dynadreamer_core::util::standard_normal;
 use dynadreamer_core::wm::dist::{straight_through_sample, unimix_probs};
-use dynadreamer_core::wm::model::{WarmUp, WmConfig, WmVariant, WorldModel};
+use dynadreamer_core::wm::model::{ContextInput, WarmUp, WmConfig, WmVariant, WorldModel};
 use dynadreamer_core::wm::transformer::KvCache;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -94,7 +94,7 @@ impl TrainConfig {
             _ => RunConfig {
                 scenario: "urban".into(),
                 seed: 0,
-                env_steps: if name == "paper" { 1_000_000 } else { 50_000 },
+                env_steps: if name == "paper" { 1_000_000 } else { 44_000 },
                 warmup_steps: 1024,
                 train_every: if name == "paper" { 1 } else { 4 },
                 replay_capacity: 100_000,
@@ -667,17 +667,33 @@ pub fn train(
             seconds_wm += t_wm.elapsed().as_secs_f64();
 
             let t_agent = Instant::now();
+            // Imagination starts from every K_ctx window of the batch (its posterior samples,
+            // so the encoder does not run again): B·(T − K_ctx + 1) starts.
             let k_ctx = rc.imagination_context;
-            let (frames, actions, psi) = batch.prefix(k_ctx)?;
+            let t_len = config.wm.seq_len;
+            let offsets: Vec<usize> = (0..=t_len - k_ctx).collect();
+            let windows = |x: &Tensor| -> Result<Tensor> {
+                let parts: Vec<Tensor> = offsets
+                    .iter()
+                    .map(|&o| x.narrow(1, o, k_ctx))
+                    .collect::<candle_core::Result<_>>()?;
+                Ok(Tensor::cat(&parts, 0)?)
+            };
+            let latents = windows(&l.latents)?;
+            let actions = windows(&batch.actions)?;
+            let psi = batch.psi.as_ref().map(&windows).transpose()?;
             let rollout = match (&ego, uses_psi(config.wm.variant)) {
                 (Some(trainer), true) => {
                     let e = &trainer.model;
                     let k = e.config.window;
                     let (mut ws, mut wa) = (Vec::new(), Vec::new());
-                    for &s in &starts {
-                        replay.window_into(s + k_ctx - 1, k, &mut ws, &mut wa);
+                    // Window order matches `windows`: offset-major, then batch.
+                    for &o in &offsets {
+                        for &s in &starts {
+                            replay.window_into(s + o + k_ctx - 1, k, &mut ws, &mut wa);
+                        }
                     }
-                    let b = starts.len();
+                    let b = starts.len() * offsets.len();
                     let mut ctx = e.imagination_start(
                         &Tensor::from_vec(ws, (b, k, 6), &device)?,
                         &Tensor::from_vec(wa, (b, k, 2), &device)?,
@@ -685,7 +701,7 @@ pub fn train(
                     agent.imagine(
                         &wm,
                         WarmUp {
-                            frames: &frames,
+                            context: ContextInput::Latents(&latents),
                             actions: &actions,
                             psi: psi.as_ref(),
                         },
@@ -701,7 +717,7 @@ pub fn train(
                 _ => agent.imagine(
                     &wm,
                     WarmUp {
-                        frames: &frames,
+                        context: ContextInput::Latents(&latents),
                         actions: &actions,
                         psi: None,
                     },

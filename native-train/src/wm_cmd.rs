@@ -7,7 +7,7 @@ use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 use dynadreamer_core::nn::{Kernels, Params};
 use dynadreamer_core::optim::{clip_scale, grad_norm, Adam};
-use dynadreamer_core::wm::model::{WarmUp, WmBatch, WmConfig, WorldModel};
+use dynadreamer_core::wm::model::{ContextInput, WarmUp, WmBatch, WmConfig, WorldModel};
 use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -259,7 +259,7 @@ fn time_update(config: &WmConfig, kernels: Kernels, updates: usize) -> Result<(W
     let ms_imagine = crate::speed_cmd::median_ms(reps, || {
         wm.imagine(
             WarmUp {
-                frames: &frames,
+                context: ContextInput::Frames(&frames),
                 actions: &actions,
                 psi: psi.as_ref(),
             },
@@ -633,7 +633,7 @@ pub fn split_metrics(
         let mut step = 0usize;
         let out = wm.imagine(
             WarmUp {
-                frames: &ctx_frames,
+                context: ContextInput::Frames(&ctx_frames),
                 actions: &ctx_actions,
                 psi: ctx_psi.as_ref(),
             },

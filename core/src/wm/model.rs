@@ -194,6 +194,8 @@ pub struct WmLosses {
     pub representation: Tensor,
     /// Mean KL(posterior ‖ prior) before free bits, for reporting.
     pub kl: Tensor,
+    /// The posterior samples z (B, T, latent), detached: imagination contexts.
+    pub latents: Tensor,
 }
 
 pub struct WorldModel {
@@ -349,17 +351,26 @@ impl WorldModel {
             dynamics,
             representation,
             kl,
+            latents: z.detach(),
         })
     }
 }
 
-/// The real warm-up context an imagination starts from: frames (B, K_ctx, 3, H, W), actions
+/// The real warm-up context an imagination starts from: the context as frames
+/// (B, K_ctx, 3, H, W) or as posterior samples already drawn (B, K_ctx, latent), actions
 /// (B, K_ctx, 2) and ψ (B, K_ctx, |ψ|).
 #[derive(Clone, Copy)]
 pub struct WarmUp<'a> {
-    pub frames: &'a Tensor,
+    pub context: ContextInput<'a>,
     pub actions: &'a Tensor,
     pub psi: Option<&'a Tensor>,
+}
+
+#[derive(Clone, Copy)]
+pub enum ContextInput<'a> {
+    Frames(&'a Tensor),
+    /// Posterior samples of a world-model update's batch: no second pass through the encoder.
+    Latents(&'a Tensor),
 }
 
 /// One imagined rollout (Algorithm `alg:dd-combined`, imagination part), every tensor detached.
@@ -393,21 +404,27 @@ impl WorldModel {
         mut next_psi: impl FnMut(&Tensor, &Tensor, &Tensor) -> Result<Tensor>,
     ) -> Result<Imagined> {
         let WarmUp {
-            frames,
+            context,
             actions,
             psi,
         } = start;
-        let (b, k, ch, hgt, wid) = frames.dims5()?;
         let c = &self.config.tokenizer;
-        let posterior = unimix_probs(
-            &self
-                .tokenizer
-                .encode(&frames.reshape((b * k, ch, hgt, wid))?)?,
-            self.config.unimix,
-        )?;
-        let z = straight_through_sample(&posterior, rng)?
-            .reshape((b, k, c.latent()))?
-            .detach();
+        let z = match context {
+            ContextInput::Frames(frames) => {
+                let (b, k, ch, hgt, wid) = frames.dims5()?;
+                let posterior = unimix_probs(
+                    &self
+                        .tokenizer
+                        .encode(&frames.reshape((b * k, ch, hgt, wid))?)?,
+                    self.config.unimix,
+                )?;
+                straight_through_sample(&posterior, rng)?
+                    .reshape((b, k, c.latent()))?
+                    .detach()
+            }
+            ContextInput::Latents(z) => z.detach(),
+        };
+        let (b, k, _latent) = z.dims3()?;
         let mut cache = KvCache::new();
         let tokens = self.embed(&z, actions, psi)?;
         let h_all = self.sequence(&tokens, psi, &mut cache)?;
@@ -415,7 +432,7 @@ impl WorldModel {
         let mut psi_t = psi
             .map(|p| p.narrow(1, k - 1, 1).and_then(|x| x.squeeze(1)))
             .transpose()?;
-        let mut alive = Tensor::ones(b, candle_core::DType::F32, frames.device())?;
+        let mut alive = Tensor::ones(b, candle_core::DType::F32, z.device())?;
         let mut out = Imagined {
             hidden: Vec::new(),
             latents: Vec::new(),
@@ -424,7 +441,7 @@ impl WorldModel {
             continues: Vec::new(),
             alive: Vec::new(),
             final_hidden: h.clone(),
-            final_latent: Tensor::zeros((b, c.latent()), candle_core::DType::F32, frames.device())?,
+            final_latent: Tensor::zeros((b, c.latent()), candle_core::DType::F32, z.device())?,
         };
         for _ in 0..horizon {
             let prior = self.prior(&h)?;
