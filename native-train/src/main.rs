@@ -98,6 +98,16 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Write what the browser demo loads from a trained run (weights, config, eval.json).
+    Export {
+        #[arg(long)]
+        run: std::path::PathBuf,
+        #[arg(long)]
+        out: std::path::PathBuf,
+        /// Store weights as f16.
+        #[arg(long)]
+        half: bool,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -440,6 +450,10 @@ fn main() -> Result<()> {
                     );
                 }
             }
+        }
+        Command::Export { run, out, half } => {
+            let r = dynadreamer_train::export_cmd::export(&run, &out, half)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::Bench {
             what: BenchCommand::Conv { batch, reps, json },

@@ -107,6 +107,29 @@ fn smoke_run_trains_all_three_modules_and_logs_them() {
         assert!(saved["conditions"]["S1"].get(key).is_some(), "{key}");
     }
     assert!(dynadreamer_train::eval_cmd::eval_run(&dir, 1, &["S9".into()], 1).is_err());
+    // Export: world model, actor only, ego-dynamics, config and eval; f16 halves the weights.
+    let web = dir.join("web");
+    let report = dynadreamer_train::export_cmd::export(&dir, &web, true).unwrap();
+    let names: Vec<&str> = report.files.iter().map(|(n, _)| n.as_str()).collect();
+    for f in [
+        "actor.safetensors",
+        "config.json",
+        "egodyn.safetensors",
+        "eval.json",
+        "wm.safetensors",
+    ] {
+        assert!(names.contains(&f), "{f} in {names:?}");
+    }
+    let actor =
+        candle_core::safetensors::load(web.join("actor.safetensors"), &candle_core::Device::Cpu)
+            .unwrap();
+    assert!(actor.keys().all(|k| k.starts_with("actor.")) && !actor.is_empty());
+    assert!(actor.values().all(|t| t.dtype() == candle_core::DType::F16));
+    let full = std::fs::metadata(dir.join("checkpoint/wm.safetensors"))
+        .unwrap()
+        .len();
+    let half = std::fs::metadata(web.join("wm.safetensors")).unwrap().len();
+    assert!(half < full * 6 / 10, "{half} vs {full}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
