@@ -203,6 +203,12 @@ fn evaluate_condition(
                     EndEvent::Timeout => m.timeout += share,
                 }
                 m.reward += total * share;
+                eprintln!(
+                    "eval {condition}: episode {}/{episodes} {} ({:.1} reward)",
+                    episode + 1,
+                    format!("{end:?}").to_lowercase(),
+                    total
+                );
                 break;
             }
         }

@@ -5,6 +5,7 @@ pub mod egodyn_cmd;
 pub mod eval_cmd;
 pub mod export_cmd;
 pub mod fleet_cmd;
+pub mod report_cmd;
 pub mod speed_cmd;
 pub mod train_cmd;
 pub mod wm_cmd;

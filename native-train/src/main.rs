@@ -108,6 +108,11 @@ enum Command {
         #[arg(long)]
         half: bool,
     },
+    /// Draw a run's training curves (and failure modes, after eval) as SVG into DIR/report.
+    Report {
+        #[arg(long)]
+        run: std::path::PathBuf,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -449,6 +454,11 @@ fn main() -> Result<()> {
                         m.success, m.collision, m.out_of_lane, m.timeout, m.reward, m.psnr, m.kl, m.state_mae.h5, m.param_rel_err
                     );
                 }
+            }
+        }
+        Command::Report { run } => {
+            for path in dynadreamer_train::report_cmd::report(&run)? {
+                println!("{path}");
             }
         }
         Command::Export { run, out, half } => {

@@ -107,6 +107,17 @@ fn smoke_run_trains_all_three_modules_and_logs_them() {
         assert!(saved["conditions"]["S1"].get(key).is_some(), "{key}");
     }
     assert!(dynadreamer_train::eval_cmd::eval_run(&dir, 1, &["S9".into()], 1).is_err());
+    // Report: SVG curves and the failure modes of the evaluation.
+    let figures = dynadreamer_train::report_cmd::report(&dir).unwrap();
+    assert!(
+        figures.iter().any(|f| f.ends_with("failure_modes.svg")),
+        "{figures:?}"
+    );
+    let svg = std::fs::read_to_string(dir.join("report/returns.svg")).unwrap();
+    assert!(
+        svg.starts_with("<svg") && svg.contains("polyline"),
+        "a drawn curve"
+    );
     // Export: world model, actor only, ego-dynamics, config and eval; f16 halves the weights.
     let web = dir.join("web");
     let report = dynadreamer_train::export_cmd::export(&dir, &web, true).unwrap();
