@@ -219,6 +219,9 @@ enum WmCommand {
         /// Sequences (8 context + 16 imagined steps) per evaluation file.
         #[arg(long, default_value_t = 64)]
         sequences: usize,
+        /// Also write a PNG strip of one zero-shot sequence: true | model | error.
+        #[arg(long)]
+        png: Option<String>,
         #[arg(long)]
         json: bool,
     },
@@ -541,9 +544,18 @@ fn main() -> Result<()> {
                 WmCommand::EvalOffline {
                     weights,
                     sequences,
+                    png,
                     json,
                 },
         } => {
+            if let Some(path) = &png {
+                let (w, h, rgb) = dynadreamer_train::wm_cmd::imagination_strip(
+                    std::path::Path::new(&weights),
+                    7,
+                )?;
+                dynadreamer_train::world_cmd::write_png(path, w, h, &rgb)?;
+                eprintln!("wrote {path}");
+            }
             let r =
                 dynadreamer_train::wm_cmd::eval_offline(std::path::Path::new(&weights), sequences)?;
             if json {

@@ -613,45 +613,7 @@ pub fn split_metrics(
             .map(|(p, r)| (p - r).abs() as f64)
             .sum::<f64>()
             / (t * sequences) as f64;
-        // Open loop: 8 context frames, then the prior with the logged actions.
-        let (ctx_frames, ctx_actions, ctx_psi) = batch.prefix(K_CTX)?;
-        let logged = batch.actions.clone();
-        // ψ during imagination follows Eq. online-ctx: the ego-dynamics module rolls the
-        // imagined ego state forward under the logged actions from the last context window.
-        let mut ego_ctx = match (egodyn, batch.psi.is_some()) {
-            (Some(e), true) => {
-                let k = e.config.window;
-                let (mut ws, mut wa) = (Vec::new(), Vec::new());
-                data.window_into(starts[0] + K_CTX - 1, k, &mut ws, &mut wa);
-                Some(e.imagination_start(
-                    &Tensor::from_vec(ws, (1, k, 6), &device)?,
-                    &Tensor::from_vec(wa, (1, k, 2), &device)?,
-                )?)
-            }
-            _ => None,
-        };
-        let mut step = 0usize;
-        let out = wm.imagine(
-            WarmUp {
-                context: ContextInput::Frames(&ctx_frames),
-                actions: &ctx_actions,
-                psi: ctx_psi.as_ref(),
-            },
-            horizon,
-            rng,
-            |_h, _z| {
-                let a = logged.narrow(1, (K_CTX + step).min(t - 1), 1)?.squeeze(1)?;
-                step += 1;
-                Ok(a)
-            },
-            |p, a, alive| match (&mut ego_ctx, egodyn) {
-                (Some(ctx), Some(e)) => {
-                    *ctx = e.imagine_step(ctx, a, Some(alive))?;
-                    Ok(ctx.psi.clone())
-                }
-                _ => Ok(p.clone()),
-            },
-        )?;
+        let out = open_loop(wm, data, egodyn, &batch, starts[0], horizon, rng)?;
         for (j, &hz) in HORIZONS.iter().enumerate() {
             let z = &out.latents[hz - 1];
             let frame = wm.tokenizer.decode(z)?;
@@ -667,8 +629,137 @@ pub fn split_metrics(
     Ok(m)
 }
 
-/// `wm eval-offline`: the metrics on the held-out training-pool and zero-shot files.
-pub fn eval_offline(weights: &std::path::Path, sequences: usize) -> Result<WmEvalReport> {
+/// Open-loop imagination of one sequence: K_CTX real frames, then the prior under the logged
+/// actions, with ψ following Eq. online-ctx from the last context window (the ego-dynamics
+/// module rolls the imagined ego state forward under the same actions).
+fn open_loop(
+    wm: &WorldModel,
+    data: &dynadreamer_core::egodyn::data::Dataset,
+    egodyn: Option<&dynadreamer_core::egodyn::EgoDynamics>,
+    batch: &WmBatch,
+    start: usize,
+    horizon: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<dynadreamer_core::wm::model::Imagined> {
+    let device = Device::Cpu;
+    let t = batch.actions.dim(1)?;
+    let (ctx_frames, ctx_actions, ctx_psi) = batch.prefix(K_CTX)?;
+    let logged = batch.actions.clone();
+    let mut ego_ctx = match (egodyn, batch.psi.is_some()) {
+        (Some(e), true) => {
+            let k = e.config.window;
+            let (mut ws, mut wa) = (Vec::new(), Vec::new());
+            data.window_into(start + K_CTX - 1, k, &mut ws, &mut wa);
+            Some(e.imagination_start(
+                &Tensor::from_vec(ws, (1, k, 6), &device)?,
+                &Tensor::from_vec(wa, (1, k, 2), &device)?,
+            )?)
+        }
+        _ => None,
+    };
+    let mut step = 0usize;
+    Ok(wm.imagine(
+        WarmUp {
+            context: ContextInput::Frames(&ctx_frames),
+            actions: &ctx_actions,
+            psi: ctx_psi.as_ref(),
+        },
+        horizon,
+        rng,
+        |_h, _z| {
+            let a = logged.narrow(1, (K_CTX + step).min(t - 1), 1)?.squeeze(1)?;
+            step += 1;
+            Ok(a)
+        },
+        |p, a, alive| match (&mut ego_ctx, egodyn) {
+            (Some(ctx), Some(e)) => {
+                *ctx = e.imagine_step(ctx, a, Some(alive))?;
+                Ok(ctx.psi.clone())
+            }
+            _ => Ok(p.clone()),
+        },
+    )?)
+}
+
+/// A strip of one zero-shot sequence, one column per step: the true frames; the model's frames
+/// (reconstructions of the K_CTX context frames framed green, then imagined frames framed red);
+/// and |difference| ×4. RGB u8 (width, height, pixels).
+pub fn imagination_strip(weights: &std::path::Path, seed: u64) -> Result<(usize, usize, Vec<u8>)> {
+    use dynadreamer_core::wm::dist::{straight_through_sample, unimix_probs};
+    let (wm, egodyn, _in_dist, zero_shot) = load_offline(weights)?;
+    let horizon = *HORIZONS.last().unwrap_or(&16);
+    let config = WmConfig {
+        seq_len: K_CTX + horizon,
+        batch: 1,
+        ..wm.config.clone()
+    };
+    let sampler = SequenceSampler::new(&zero_shot, &config, egodyn.as_ref())?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let starts = sampler.random_starts(1, &mut rng);
+    let batch = sampler.batch(&starts, &config, &Device::Cpu)?;
+    let (t, s) = (config.seq_len, config.tokenizer.image);
+    let truth = batch.images.reshape((t, 3, s, s))?;
+    let ctx = truth.narrow(0, 0, K_CTX)?;
+    let posterior = unimix_probs(&wm.tokenizer.encode(&ctx)?, config.unimix)?;
+    let z = straight_through_sample(&posterior, &mut rng)?
+        .reshape((K_CTX, config.tokenizer.latent()))?;
+    let recon = wm.tokenizer.decode(&z)?;
+    let out = open_loop(
+        &wm,
+        &zero_shot,
+        egodyn.as_ref(),
+        &batch,
+        starts[0],
+        horizon,
+        &mut rng,
+    )?;
+    let imagined = wm.tokenizer.decode(&Tensor::cat(&out.latents, 0)?)?;
+    let model = Tensor::cat(&[recon, imagined], 0)?.clamp(0f32, 1f32)?;
+    let error = ((&model - &truth)?.abs()? * 4.0)?.clamp(0f32, 1f32)?;
+    let (border, tile) = (2, s + 4);
+    let (width, height) = (t * tile, 3 * tile);
+    let mut rgb = vec![255u8; width * height * 3];
+    for (row, images) in [&truth, &model, &error].iter().enumerate() {
+        let px = images
+            .permute((0, 2, 3, 1))?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        for col in 0..t {
+            let frame = match (row, col < K_CTX) {
+                (1, true) => [40u8, 170, 60],
+                (1, false) => [200, 40, 40],
+                _ => [255, 255, 255],
+            };
+            let (x0, y0) = (col * tile, row * tile);
+            for y in 0..tile {
+                for x in 0..tile {
+                    let inner =
+                        (border..border + s).contains(&x) && (border..border + s).contains(&y);
+                    let at = ((y0 + y) * width + x0 + x) * 3;
+                    if inner {
+                        let src = ((col * s + (y - border)) * s + (x - border)) * 3;
+                        for c in 0..3 {
+                            rgb[at + c] = (px[src + c] * 255.0).round() as u8;
+                        }
+                    } else if (1..tile - 1).contains(&x) && (1..tile - 1).contains(&y) {
+                        rgb[at..at + 3].copy_from_slice(&frame);
+                    }
+                }
+            }
+        }
+    }
+    Ok((width, height, rgb))
+}
+
+type OfflineModels = (
+    WorldModel,
+    Option<dynadreamer_core::egodyn::EgoDynamics>,
+    dynadreamer_core::egodyn::data::Dataset,
+    dynadreamer_core::egodyn::data::Dataset,
+);
+
+/// An offline run's world model, its ego-dynamics module and its two held-out files.
+fn load_offline(weights: &std::path::Path) -> Result<OfflineModels> {
     let info: WmRunInfo =
         serde_json::from_str(&std::fs::read_to_string(weights.join("run.json"))?)?;
     let bytes = std::fs::read(weights.join("weights.safetensors"))?;
@@ -680,9 +771,17 @@ pub fn eval_offline(weights: &std::path::Path, sequences: usize) -> Result<WmEva
         None => None,
     };
     let (eval, zero) = crate::egodyn_cmd::eval_paths(std::path::Path::new(&info.data));
-    let mut rng = ChaCha8Rng::seed_from_u64(12345);
     let in_dist = crate::egodyn_cmd::load_data(&eval)?;
     let zero_shot = crate::egodyn_cmd::load_data(&zero)?;
+    Ok((wm, egodyn, in_dist, zero_shot))
+}
+
+/// `wm eval-offline`: the metrics on the held-out training-pool and zero-shot files.
+pub fn eval_offline(weights: &std::path::Path, sequences: usize) -> Result<WmEvalReport> {
+    let info: WmRunInfo =
+        serde_json::from_str(&std::fs::read_to_string(weights.join("run.json"))?)?;
+    let (wm, egodyn, in_dist, zero_shot) = load_offline(weights)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(12345);
     Ok(WmEvalReport {
         variant: format!("{:?}", info.config.variant).to_lowercase(),
         updates: info.updates,
