@@ -10,6 +10,7 @@
 
 pub mod agent;
 pub mod conv;
+pub mod demo;
 pub mod egodyn;
 pub mod metrics;
 pub mod nn;

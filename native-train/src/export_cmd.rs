@@ -1,7 +1,7 @@
 //! `dynadreamer export --run DIR --out DIR`: what the browser demo loads from a trained run —
 //! the world model, the actor (the critics are training-only), the ego-dynamics module with its
-//! normalisation scales, the resolved config as JSON and the run's eval.json — as safetensors,
-//! optionally in f16 to halve the download.
+//! normalisation scales as safetensors (optionally f16 to halve the download), the
+//! `core::demo::ModelCard` as `config.json`, the training config and the run's eval.json.
 
 use std::path::Path;
 
@@ -64,16 +64,19 @@ pub fn export(run: &Path, out: &Path, half: bool) -> Result<ExportReport> {
             DType::F32,
         )?;
     }
-    let config = serde_json::json!({
-        "config": trained.config,
-        "env_steps": trained.env_steps,
-        "egodyn": trained.ego.as_ref().map(|e| &e.config),
-        "dtype": format!("{dtype:?}").to_lowercase(),
-    });
+    let card = dynadreamer_core::demo::ModelCard {
+        wm: trained.config.wm.clone(),
+        agent: trained.config.agent.clone(),
+        egodyn: trained.ego.as_ref().map(|e| e.config.clone()),
+        scenario: trained.config.run.scenario.clone(),
+        env_steps: trained.env_steps,
+    };
     std::fs::write(
         out.join("config.json"),
-        serde_json::to_string_pretty(&config)?,
+        serde_json::to_string_pretty(&card)?,
     )?;
+    // The whole training config, for the record.
+    std::fs::write(out.join("train.toml"), trained.config.to_toml()?)?;
     if run.join("eval.json").exists() {
         std::fs::copy(run.join("eval.json"), out.join("eval.json"))?;
     }

@@ -141,6 +141,20 @@ fn smoke_run_trains_all_three_modules_and_logs_them() {
         .len();
     let half = std::fs::metadata(web.join("wm.safetensors")).unwrap().len();
     assert!(half < full * 6 / 10, "{half} vs {full}");
+    // The demo loads the export: its session drives with the exported actor.
+    use dynadreamer_core::demo::{ModelCard, Models, Session};
+    let card: ModelCard =
+        serde_json::from_str(&std::fs::read_to_string(web.join("config.json")).unwrap()).unwrap();
+    let read = |f: &str| std::fs::read(web.join(f)).unwrap();
+    let models = Models::from_bytes(
+        card,
+        &read("wm.safetensors"),
+        Some(&read("actor.safetensors")),
+        Some(&read("egodyn.safetensors")),
+    )
+    .unwrap();
+    let mut session = Session::new(models, "urban", "Microlino", 5, 3).unwrap();
+    assert_eq!(session.tick().unwrap().imagined.len(), 3);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

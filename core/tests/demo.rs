@@ -1,0 +1,101 @@
+//! The demo session: exported-layout weights from bytes, ticks with the real and imagined
+//! frames and θ̂, and clear errors for truncated or missing weights.
+
+use candle_core::Device;
+use dynadreamer_core::agent::AgentConfig;
+use dynadreamer_core::demo::{ModelCard, Models, Session};
+use dynadreamer_core::egodyn::{EgoDynConfig, EgoDynamics, Normaliser};
+use dynadreamer_core::nn::Params;
+use dynadreamer_core::wm::model::{WmConfig, WorldModel};
+
+/// Seeded smoke networks in the layout `dynadreamer export` writes.
+fn exported() -> (ModelCard, Vec<u8>, Vec<u8>, Vec<u8>) {
+    let card = ModelCard {
+        wm: WmConfig::smoke(),
+        agent: AgentConfig::smoke(),
+        egodyn: Some(EgoDynConfig::smoke()),
+        scenario: "urban".into(),
+        env_steps: 0,
+    };
+    let dev = Device::Cpu;
+    let wm_params = Params::seeded(1, &dev);
+    WorldModel::new(&wm_params, card.wm.clone()).unwrap();
+    let agent_params = Params::seeded(2, &dev);
+    let inputs = card.wm.tokenizer.latent() + card.wm.width;
+    dynadreamer_core::agent::Agent::new(agent_params.clone(), card.agent.clone(), inputs).unwrap();
+    let ego = EgoDynamics::new(
+        EgoDynConfig::smoke(),
+        Normaliser::from_fleet([5.0, 0.3, 1.0, 1.5, 0.15, 0.5]),
+        &dev,
+    )
+    .unwrap();
+    (
+        card,
+        wm_params.to_safetensors(Vec::new()).unwrap(),
+        agent_params.to_safetensors(Vec::new()).unwrap(),
+        ego.to_safetensors().unwrap(),
+    )
+}
+
+#[test]
+fn a_session_ticks_with_real_and_imagined_frames_and_theta() {
+    let (card, wm, actor, ego) = exported();
+    let side = card.wm.tokenizer.image;
+    let models = Models::from_bytes(card, &wm, Some(&actor), Some(&ego)).unwrap();
+    let mut session = Session::new(models, "urban", "Microlino", 3, 4).unwrap();
+    let mut ticks = 0;
+    for _ in 0..20 {
+        let t = session.tick().unwrap();
+        ticks += 1;
+        assert_eq!(t.bev.len(), side * side * 3);
+        assert_eq!(t.imagined.len(), 4);
+        assert!(t.imagined.iter().all(|f| f.len() == side * side * 3));
+        // Imagined frames are decoded images, not blank buffers.
+        assert!(t.imagined[0].iter().any(|&p| p != t.imagined[0][0]));
+        let theta = t.theta_hat.expect("θ̂ with ego-dynamics weights");
+        assert!(theta.iter().all(|v| v.is_finite() && *v > 0.0), "{theta:?}");
+        assert_eq!(t.vehicle, "Microlino");
+        if t.end.is_some() {
+            assert!(session.tick().is_err(), "an ended episode does not tick");
+            break;
+        }
+    }
+    assert!(ticks > 0);
+}
+
+#[test]
+fn bad_weights_are_errors_that_say_what_is_wrong() {
+    let (card, wm, actor, ego) = exported();
+    let err = Models::from_bytes(card.clone(), &wm[..wm.len() / 2], Some(&actor), Some(&ego))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("world-model") && err.contains("truncated"),
+        "{err}"
+    );
+    let err = Models::from_bytes(card.clone(), &wm, Some(&actor), None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("ego-dynamics"), "{err}");
+    // Actor weights from another network: a missing tensor is named.
+    let err = Models::from_bytes(card.clone(), &wm, Some(&ego), Some(&ego))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("actor."), "{err}");
+    // Without actor weights the expert drives.
+    let models = Models::from_bytes(card, &wm, None, Some(&ego)).unwrap();
+    let mut session = Session::new(models, "highway", "Fusorosa", 1, 2).unwrap();
+    let t = session.tick().unwrap();
+    assert_eq!(t.imagined.len(), 2);
+    assert!(Session::new(
+        Models::from_bytes(exported().0, &wm, None, Some(&ego)).unwrap(),
+        "mars",
+        "Fusorosa",
+        1,
+        2
+    )
+    .is_err());
+}
