@@ -265,7 +265,7 @@ impl Session {
             ego: step.info.ego.to_array(),
             action,
             reward: step.reward,
-            reward_terms: step.info.reward_terms.clone(),
+            reward_terms: step.info.reward_terms,
             end: step.info.end,
             vehicle: self.info.vehicle.clone(),
         };
