@@ -200,6 +200,11 @@ impl Session {
         &self.models
     }
 
+    /// The networks back, for the next episode's session.
+    pub fn into_models(self) -> Models {
+        self.models
+    }
+
     /// Advances one step: identify, encode, act, imagine `horizon` frames ahead, step the car.
     pub fn tick(&mut self) -> Result<Tick> {
         if self.ended {

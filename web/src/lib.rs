@@ -63,3 +63,174 @@ pub fn tokenizer_speed(batch: u32, reps: u32) -> Result<String, JsError> {
         candle.train_step_ms / fast.train_step_ms
     ))
 }
+
+fn js(e: impl std::fmt::Display) -> JsError {
+    JsError::new(&e.to_string())
+}
+
+/// RGB u8 → RGBA u8 for a canvas.
+fn rgba(rgb: &[u8]) -> Vec<u8> {
+    rgb.chunks(3)
+        .flat_map(|p| [p[0], p[1], p[2], 255])
+        .collect()
+}
+
+/// The demo: exported weights (see `dynadreamer export`) driving episodes in the browser.
+#[wasm_bindgen]
+pub struct Demo {
+    models: Option<dynadreamer_core::demo::Models>,
+    session: Option<dynadreamer_core::demo::Session>,
+}
+
+#[wasm_bindgen]
+impl Demo {
+    /// `config` is the export's config.json; `wm`, `actor` and `egodyn` its safetensors bytes
+    /// (no actor: the expert drives; no egodyn: only for `storm`).
+    #[wasm_bindgen(constructor)]
+    pub fn new(
+        config: &str,
+        wm: &[u8],
+        actor: Option<Vec<u8>>,
+        egodyn: Option<Vec<u8>>,
+    ) -> Result<Demo, JsError> {
+        let card: dynadreamer_core::demo::ModelCard =
+            serde_json::from_str(config).map_err(|e| js(format!("config.json: {e}")))?;
+        let models = dynadreamer_core::demo::Models::from_bytes(
+            card,
+            wm,
+            actor.as_deref(),
+            egodyn.as_deref(),
+        )
+        .map_err(js)?;
+        Ok(Demo {
+            models: Some(models),
+            session: None,
+        })
+    }
+
+    /// Starts an episode: `scenario` urban | highway, `vehicle` a fleet name, `train-pool` or
+    /// `zero-shot`, `horizon` imagined frames per tick.
+    pub fn reset(
+        &mut self,
+        scenario: &str,
+        vehicle: &str,
+        seed: u32,
+        horizon: u32,
+    ) -> Result<(), JsError> {
+        // Bad names are refused before the models move into a session, so they survive.
+        Scenario::parse(scenario).map_err(js)?;
+        dynadreamer_core::sim::env::VehicleChoice::parse(vehicle).map_err(js)?;
+        let models = match (self.session.take(), self.models.take()) {
+            (Some(session), _) => session.into_models(),
+            (None, Some(models)) => models,
+            (None, None) => return Err(js("the demo lost its models in a failed reset")),
+        };
+        let session = dynadreamer_core::demo::Session::new(
+            models,
+            scenario,
+            vehicle,
+            u64::from(seed),
+            horizon as usize,
+        )
+        .map_err(js)?;
+        self.session = Some(session);
+        Ok(())
+    }
+
+    /// One tick; an error (not a panic) before `reset` or after the episode ended.
+    pub fn step(&mut self) -> Result<DemoTick, JsError> {
+        let session = self
+            .session
+            .as_mut()
+            .ok_or_else(|| js("call reset first"))?;
+        let tick = session.tick().map_err(js)?;
+        Ok(DemoTick { tick })
+    }
+
+    /// Side of the BEV frames in pixels.
+    #[wasm_bindgen(js_name = frameSize)]
+    pub fn frame_size(&self) -> usize {
+        let models = self
+            .session
+            .as_ref()
+            .map(|s| s.models())
+            .or(self.models.as_ref());
+        models.map_or(0, |m| m.card.wm.tokenizer.image)
+    }
+}
+
+/// What one tick shows.
+#[wasm_bindgen]
+pub struct DemoTick {
+    tick: dynadreamer_core::demo::Tick,
+}
+
+#[wasm_bindgen]
+impl DemoTick {
+    /// The real BEV as RGBA.
+    pub fn bev(&self) -> Vec<u8> {
+        rgba(&self.tick.bev)
+    }
+
+    /// All imagined frames as RGBA, one after the other.
+    pub fn imagined(&self) -> Vec<u8> {
+        self.tick.imagined.iter().flat_map(|f| rgba(f)).collect()
+    }
+
+    #[wasm_bindgen(js_name = imaginedCount)]
+    pub fn imagined_count(&self) -> usize {
+        self.tick.imagined.len()
+    }
+
+    /// θ̂ = [m, Iz, lf, lr, Cf, Cr, δmax] (empty without an ego-dynamics module).
+    #[wasm_bindgen(js_name = thetaHat)]
+    pub fn theta_hat(&self) -> Vec<f32> {
+        self.tick.theta_hat.map(|t| t.to_vec()).unwrap_or_default()
+    }
+
+    #[wasm_bindgen(js_name = thetaTrue)]
+    pub fn theta_true(&self) -> Vec<f32> {
+        self.tick.theta_true.to_vec()
+    }
+
+    /// x_t = [vx, vy, ax, ay, ω, ω̇].
+    pub fn ego(&self) -> Vec<f64> {
+        self.tick.ego.to_vec()
+    }
+
+    pub fn action(&self) -> Vec<f32> {
+        self.tick.action.to_vec()
+    }
+
+    pub fn reward(&self) -> f64 {
+        self.tick.reward
+    }
+
+    /// The reward terms in the order of `RewardTerms::NAMES`.
+    #[wasm_bindgen(js_name = rewardTerms)]
+    pub fn reward_terms(&self) -> Vec<f64> {
+        let r = &self.tick.reward_terms;
+        vec![
+            r.speed,
+            r.lateral,
+            r.heading,
+            r.waypoint,
+            r.stability,
+            r.collision,
+            r.destination,
+        ]
+    }
+
+    /// collision | outoflane | arrival | timeout, or undefined while the episode runs.
+    pub fn end(&self) -> Option<String> {
+        self.tick.end.map(|e| format!("{e:?}").to_lowercase())
+    }
+
+    pub fn step(&self) -> u32 {
+        self.tick.step
+    }
+
+    pub fn vehicle(&self) -> String {
+        self.tick.vehicle.clone()
+    }
+}

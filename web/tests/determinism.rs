@@ -100,3 +100,68 @@ fn gemm_conv_matches_candle_in_wasm() {
         assert!(rel(a, r) < 1e-4, "gradient {}", rel(a, r));
     }
 }
+
+/// The demo API in wasm on seeded smoke weights in the export layout: 30 ticks with frames of
+/// the right size, imagined frames that are not blank, θ̂ positive and finite; a truncated
+/// weight buffer and a bad vehicle are errors, not panics.
+#[wasm_bindgen_test]
+fn demo_runs_an_episode_and_rejects_bad_input() {
+    use dynadreamer_core::agent::{Agent, AgentConfig};
+    use dynadreamer_core::demo::ModelCard;
+    use dynadreamer_core::egodyn::{EgoDynConfig, EgoDynamics, Normaliser};
+    use dynadreamer_core::nn::Params;
+    use dynadreamer_core::wm::model::{WmConfig, WorldModel};
+    use dynadreamer_web::Demo;
+    let dev = candle_core::Device::Cpu;
+    let card = ModelCard {
+        wm: WmConfig::smoke(),
+        agent: AgentConfig::smoke(),
+        egodyn: Some(EgoDynConfig::smoke()),
+        scenario: "urban".into(),
+        env_steps: 0,
+    };
+    let wm = Params::seeded(1, &dev);
+    WorldModel::new(&wm, card.wm.clone()).unwrap();
+    let agent = Params::seeded(2, &dev);
+    Agent::new(
+        agent.clone(),
+        card.agent.clone(),
+        card.wm.tokenizer.latent() + card.wm.width,
+    )
+    .unwrap();
+    let ego = EgoDynamics::new(
+        EgoDynConfig::smoke(),
+        Normaliser::from_fleet([5.0, 0.3, 1.0, 1.5, 0.15, 0.5]),
+        &dev,
+    )
+    .unwrap();
+    let config = serde_json::to_string(&card).unwrap();
+    let (wm, agent, ego) = (
+        wm.to_safetensors(Vec::new()).unwrap(),
+        agent.to_safetensors(Vec::new()).unwrap(),
+        ego.to_safetensors().unwrap(),
+    );
+    let mut demo = Demo::new(&config, &wm, Some(agent.clone()), Some(ego.clone())).unwrap();
+    assert!(demo.step().is_err(), "step before reset is an error");
+    assert!(demo.reset("urban", "Batmobile", 1, 4).is_err());
+    demo.reset("urban", "Microlino", 1, 4).unwrap();
+    let side = demo.frame_size();
+    for _ in 0..30 {
+        let t = demo.step().unwrap();
+        assert_eq!(t.bev().len(), side * side * 4);
+        assert_eq!(t.imagined_count(), 4);
+        let frames = t.imagined();
+        assert_eq!(frames.len(), 4 * side * side * 4);
+        assert!(
+            frames.iter().any(|&p| p != frames[0]),
+            "imagined frames are not blank"
+        );
+        let theta = t.theta_hat();
+        assert_eq!(theta.len(), 7);
+        assert!(theta.iter().all(|v| v.is_finite() && *v > 0.0));
+        if t.end().is_some() {
+            demo.reset("urban", "Microlino", 2, 4).unwrap();
+        }
+    }
+    assert!(Demo::new(&config, &wm[..wm.len() / 3], Some(agent), Some(ego)).is_err());
+}
