@@ -94,7 +94,7 @@ impl TrainConfig {
             _ => RunConfig {
                 scenario: "urban".into(),
                 seed: 0,
-                env_steps: if name == "paper" { 1_000_000 } else { 44_000 },
+                env_steps: if name == "paper" { 1_000_000 } else { 34_000 },
                 warmup_steps: 1024,
                 train_every: if name == "paper" { 1 } else { 4 },
                 replay_capacity: 100_000,
