@@ -735,106 +735,30 @@ impl FusedSilu {
     }
 }
 
-struct Conv2d {
+/// conv2d (`transposed` = false) or conv_transpose2d over (input, weight, bias), then `silu`.
+/// The two are adjoint: with the plan of the large image, a conv reads it through
+/// space-to-depth and writes the small grid, a transposed conv does the reverse, and each one's
+/// backward is the other's forward plus the weight gradient.
+struct GemmConv {
     stride: usize,
     pad: usize,
+    transposed: bool,
     silu: FusedSilu,
     /// The forward's packed weight, reused by the input gradient.
     packed: Mutex<Option<Vec<f32>>>,
-    /// The forward's space-to-depth input, kept for the weight gradient (freed with the graph).
-    blocks: Mutex<Option<Vec<f32>>>,
+    /// The forward's input in the layout the weight gradient reads (the space-to-depth blocks
+    /// of a conv's image, the grid of a transposed conv's input); freed with the graph.
+    saved: Mutex<Option<Vec<f32>>>,
 }
 
-impl CustomOp3 for Conv2d {
-    fn name(&self) -> &'static str {
-        "gemm-conv2d"
-    }
-
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        ws: &CpuStorage,
-        wl: &Layout,
-        bs: &CpuStorage,
-        bl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let dims = dims4(xl, "input")?;
-        let (outputs, k) = check_weight(dims4(wl, "weight")?, bl.dims(), dims.1, false)?;
-        let plan = Plan::new(dims, k, self.stride, self.pad)?;
-        let (x, w, b) = (
-            cpu_slice(xs, xl, "input")?,
-            cpu_slice(ws, wl, "weight")?,
-            cpu_slice(bs, bl, "bias")?,
-        );
-        let blocks = plan.space_to_depth(x);
-        let packed = plan.pack_weight(w, outputs);
-        let grid = plan.forward(&packed, &blocks, outputs)?;
-        *lock(&self.blocks) = Some(blocks);
-        *lock(&self.packed) = Some(packed);
-        let mut y = plan.off_grid(&grid, plan.columns(), outputs, Some(b));
-        self.silu.apply(&mut y);
-        Ok((
-            CpuStorage::F32(y),
-            Shape::from((plan.batch, outputs, plan.out_h, plan.out_w)),
-        ))
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _b: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let dims = x.dims4()?;
-        let (outputs, _, k, _) = w.dims4()?;
-        let plan = Plan::new(dims, k, self.stride, self.pad)?;
-        let device = x.device();
-        let (dy, db) = with_data(grad, "gradient", |g| {
-            let pre = self.silu.grad(g)?;
-            let g = pre.as_deref().unwrap_or(g);
-            let plane = plan.out_h * plan.out_w;
-            Ok((plan.onto_grid(g, outputs), channel_sums(g, outputs, plane)))
-        })?;
-        let blocks = match lock(&self.blocks).take() {
-            Some(blocks) => blocks,
-            None => with_data(x, "input", |x| Ok(plan.space_to_depth(x)))?,
-        };
-        let dw = plan.unpack_weight(&plan.weight_grad(&dy, &blocks, outputs)?, outputs);
-        drop(blocks);
-        let dx = if needs_grad(x) {
-            let packed = match lock(&self.packed).take() {
-                Some(packed) => packed,
-                None => with_data(w, "weight", |w| Ok(plan.pack_weight(w, outputs)))?,
-            };
-            let dx = plan.depth_to_space(&plan.input_grad(&packed, &dy, outputs)?);
-            Some(Tensor::from_vec(dx, dims, device)?)
-        } else {
-            None
-        };
-        Ok((
-            dx,
-            Some(Tensor::from_vec(dw, w.shape(), device)?),
-            Some(Tensor::from_vec(db, outputs, device)?),
-        ))
-    }
-}
-
-struct ConvTranspose2d {
-    stride: usize,
-    pad: usize,
-    silu: FusedSilu,
-    /// The forward's packed weight, reused by the input gradient.
-    packed: Mutex<Option<Vec<f32>>>,
-    /// The forward's input on the grid, kept for the weight gradient.
-    grid: Mutex<Option<Vec<f32>>>,
-}
-
-impl ConvTranspose2d {
-    /// The plan of the (large) output image for an input of `dims` and `outputs` channels.
+impl GemmConv {
+    /// The plan of the large image, and the output and input channel counts of the weight read
+    /// as a conv weight (O, C, k, k): a transposed weight (C_in, C_out, k, k) is one with
+    /// O = C_in over C = C_out.
     fn plan(&self, dims: (usize, usize, usize, usize), outputs: usize, k: usize) -> Result<Plan> {
+        if !self.transposed {
+            return Plan::new(dims, k, self.stride, self.pad);
+        }
         let (n, _c, h, w) = dims;
         let side = |len: usize| ((len.max(1) - 1) * self.stride + k).checked_sub(2 * self.pad);
         let (Some(height), Some(width)) = (side(h), side(w)) else {
@@ -849,11 +773,24 @@ impl ConvTranspose2d {
         }
         Ok(plan)
     }
+
+    /// The input in the layout its weight gradient reads.
+    fn saved_input(&self, plan: &Plan, x: &[f32], small: usize) -> Vec<f32> {
+        if self.transposed {
+            plan.onto_grid(x, small)
+        } else {
+            plan.space_to_depth(x)
+        }
+    }
 }
 
-impl CustomOp3 for ConvTranspose2d {
+impl CustomOp3 for GemmConv {
     fn name(&self) -> &'static str {
-        "gemm-conv-transpose2d"
+        if self.transposed {
+            "gemm-conv-transpose2d"
+        } else {
+            "gemm-conv2d"
+        }
     }
 
     fn cpu_fwd(
@@ -866,32 +803,34 @@ impl CustomOp3 for ConvTranspose2d {
         bl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let dims = dims4(xl, "input")?;
-        let (outputs, k) = check_weight(dims4(wl, "weight")?, bl.dims(), dims.1, true)?;
+        let (outputs, k) = check_weight(dims4(wl, "weight")?, bl.dims(), dims.1, self.transposed)?;
         let plan = self.plan(dims, outputs, k)?;
         let (x, w, b) = (
             cpu_slice(xs, xl, "input")?,
             cpu_slice(ws, wl, "weight")?,
             cpu_slice(bs, bl, "bias")?,
         );
-        // The transposed weight (C_in, C_out, k, k) indexes like a conv weight with
-        // O = C_in outputs over C_out channels.
-        let inputs = dims.1;
-        let grid = plan.onto_grid(x, inputs);
-        let packed = plan.pack_weight(w, inputs);
-        let blocks = plan.input_grad(&packed, &grid, inputs)?;
-        *lock(&self.grid) = Some(grid);
+        // Channels of the small side: a conv's outputs, a transposed conv's inputs.
+        let small = if self.transposed { dims.1 } else { outputs };
+        let input = self.saved_input(&plan, x, small);
+        let packed = plan.pack_weight(w, small);
+        let (mut y, shape) = if self.transposed {
+            let mut y = plan.depth_to_space(&plan.input_grad(&packed, &input, small)?);
+            let plane = plan.height * plan.width;
+            for (i, p) in y.chunks_mut(plane).enumerate() {
+                let add = b[i % outputs];
+                p.iter_mut().for_each(|v| *v += add);
+            }
+            (y, (plan.batch, outputs, plan.height, plan.width))
+        } else {
+            let grid = plan.forward(&packed, &input, outputs)?;
+            let y = plan.off_grid(&grid, plan.columns(), outputs, Some(b));
+            (y, (plan.batch, outputs, plan.out_h, plan.out_w))
+        };
+        *lock(&self.saved) = Some(input);
         *lock(&self.packed) = Some(packed);
-        let mut y = plan.depth_to_space(&blocks);
-        let plane = plan.height * plan.width;
-        for (i, p) in y.chunks_mut(plane).enumerate() {
-            let add = b[i % outputs];
-            p.iter_mut().for_each(|v| *v += add);
-        }
         self.silu.apply(&mut y);
-        Ok((
-            CpuStorage::F32(y),
-            Shape::from((plan.batch, outputs, plan.height, plan.width)),
-        ))
+        Ok((CpuStorage::F32(y), Shape::from(shape)))
     }
 
     fn bwd(
@@ -903,28 +842,44 @@ impl CustomOp3 for ConvTranspose2d {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let dims = x.dims4()?;
-        let (inputs, outputs, k, _) = w.dims4()?;
+        let (w0, w1, k, _) = w.dims4()?;
+        let (outputs, small) = if self.transposed { (w1, w0) } else { (w0, w0) };
         let plan = self.plan(dims, outputs, k)?;
         let device = x.device();
-        let (blocks, db) = with_data(grad, "gradient", |g| {
+        // The output gradient in the layout the weight gradient reads, and the bias gradient.
+        let (dy, db) = with_data(grad, "gradient", |g| {
             let pre = self.silu.grad(g)?;
             let g = pre.as_deref().unwrap_or(g);
-            let plane = plan.height * plan.width;
-            Ok((plan.space_to_depth(g), channel_sums(g, outputs, plane)))
+            let plane = g.len() / (plan.batch * outputs);
+            let dy = if self.transposed {
+                plan.space_to_depth(g)
+            } else {
+                plan.onto_grid(g, outputs)
+            };
+            Ok((dy, channel_sums(g, outputs, plane)))
         })?;
-        let grid = match lock(&self.grid).take() {
-            Some(grid) => grid,
-            None => with_data(x, "input", |x| Ok(plan.onto_grid(x, inputs)))?,
+        let input = match lock(&self.saved).take() {
+            Some(input) => input,
+            None => with_data(x, "input", |x| Ok(self.saved_input(&plan, x, small)))?,
         };
-        let dw = plan.unpack_weight(&plan.weight_grad(&grid, &blocks, inputs)?, inputs);
-        drop(grid);
+        let (grid, blocks) = if self.transposed {
+            (&input, &dy)
+        } else {
+            (&dy, &input)
+        };
+        let dw = plan.unpack_weight(&plan.weight_grad(grid, blocks, small)?, small);
+        drop(input);
         let dx = if needs_grad(x) {
             let packed = match lock(&self.packed).take() {
                 Some(packed) => packed,
-                None => with_data(w, "weight", |w| Ok(plan.pack_weight(w, inputs)))?,
+                None => with_data(w, "weight", |w| Ok(plan.pack_weight(w, small)))?,
             };
-            let dx_grid = plan.forward(&packed, &blocks, inputs)?;
-            let dx = plan.off_grid(&dx_grid, plan.columns(), inputs, None);
+            let dx = if self.transposed {
+                let dx_grid = plan.forward(&packed, &dy, small)?;
+                plan.off_grid(&dx_grid, plan.columns(), small, None)
+            } else {
+                plan.depth_to_space(&plan.input_grad(&packed, &dy, small)?)
+            };
             Some(Tensor::from_vec(dx, dims, device)?)
         } else {
             None
@@ -1067,6 +1022,22 @@ pub enum Post {
     Silu,
 }
 
+fn apply(x: &Tensor, weight: &Tensor, bias: &Tensor, op: GemmConv) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
+}
+
+fn op(stride: usize, pad: usize, transposed: bool, post: Post) -> GemmConv {
+    GemmConv {
+        stride,
+        pad,
+        transposed,
+        silu: FusedSilu::new(post == Post::Silu),
+        packed: Mutex::default(),
+        saved: Mutex::default(),
+    }
+}
+
 /// conv2d(x, weight) + bias through gemm (same numbers as candle's `conv2d` with dilation 1
 /// and one group, followed by a per-channel bias). The kernel must be a multiple of the stride.
 pub fn conv2d(
@@ -1088,17 +1059,7 @@ pub fn conv2d_post(
     pad: usize,
     post: Post,
 ) -> Result<Tensor> {
-    x.contiguous()?.apply_op3(
-        &weight.contiguous()?,
-        &bias.contiguous()?,
-        Conv2d {
-            stride,
-            pad,
-            silu: FusedSilu::new(post == Post::Silu),
-            blocks: Mutex::default(),
-            packed: Mutex::default(),
-        },
-    )
+    apply(x, weight, bias, op(stride, pad, false, post))
 }
 
 /// conv_transpose2d(x, weight) + bias through gemm (candle's `conv_transpose2d` with output
@@ -1122,15 +1083,5 @@ pub fn conv_transpose2d_post(
     pad: usize,
     post: Post,
 ) -> Result<Tensor> {
-    x.contiguous()?.apply_op3(
-        &weight.contiguous()?,
-        &bias.contiguous()?,
-        ConvTranspose2d {
-            stride,
-            pad,
-            silu: FusedSilu::new(post == Post::Silu),
-            grid: Mutex::default(),
-            packed: Mutex::default(),
-        },
-    )
+    apply(x, weight, bias, op(stride, pad, true, post))
 }
