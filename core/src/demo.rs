@@ -25,7 +25,6 @@ use crate::sim::env::{
 };
 use crate::sim::expert::Expert;
 use crate::sim::task::{EndEvent, RewardTerms};
-use crate::wm::dist::{straight_through_sample, unimix_probs};
 use crate::wm::model::{ContextInput, WarmUp, WmConfig, WmVariant, WorldModel};
 
 fn fail<T>(message: String) -> Result<T> {
@@ -43,6 +42,49 @@ pub struct ModelCard {
     /// The scenario the agent was trained on.
     pub scenario: String,
     pub env_steps: usize,
+}
+
+impl ModelCard {
+    /// The smoke-sized networks (tests, and a page without trained weights).
+    pub fn smoke() -> Self {
+        Self {
+            wm: WmConfig::smoke(),
+            agent: AgentConfig::smoke(),
+            egodyn: Some(EgoDynConfig::smoke()),
+            scenario: "urban".into(),
+            env_steps: 0,
+        }
+    }
+}
+
+/// Weight bytes in the layout `dynadreamer export` writes.
+pub struct Weights {
+    pub wm: Vec<u8>,
+    pub actor: Vec<u8>,
+    pub egodyn: Option<Vec<u8>>,
+}
+
+/// Untrained networks of `card` drawn from `seed`, as export-layout bytes.
+pub fn seeded_weights(card: &ModelCard, seed: u64) -> Result<Weights> {
+    let device = Device::Cpu;
+    let wm = Params::seeded(seed, &device);
+    WorldModel::new(&wm, card.wm.clone())?;
+    let agent = Params::seeded(seed + 1, &device);
+    let inputs = card.wm.tokenizer.latent() + card.wm.width;
+    crate::agent::Agent::new(agent.clone(), card.agent.clone(), inputs)?;
+    let egodyn = match &card.egodyn {
+        Some(config) => {
+            // Typical state spreads of the fleet's driving, [vx, vy, ax, ay, ω, ω̇].
+            let norm = crate::egodyn::Normaliser::from_fleet([5.0, 0.3, 1.0, 1.5, 0.15, 0.5]);
+            Some(EgoDynamics::new(config.clone(), norm, &device)?.to_safetensors()?)
+        }
+        None => None,
+    };
+    Ok(Weights {
+        wm: wm.to_safetensors(Vec::new())?,
+        actor: agent.to_safetensors(Vec::new())?,
+        egodyn,
+    })
 }
 
 /// The networks of a session.
@@ -167,9 +209,7 @@ impl Session {
     ) -> Result<Self> {
         let scenario =
             Scenario::parse(scenario).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-        let mut config = EnvConfig::new(scenario);
-        config.render = true;
-        config.bev_size = models.card.wm.tokenizer.image;
+        let config = EnvConfig::new(scenario).with_bev_size(models.card.wm.tokenizer.image);
         let mut env =
             DrivingEnv::new(config).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let options = ResetOptions {
@@ -222,13 +262,9 @@ impl Session {
             }
             None => None,
         };
-        let side = c.tokenizer.image;
-        let pixels: Vec<f32> = self.obs.bev.iter().map(|&p| p as f32 / 255.0).collect();
-        let frame = Tensor::from_vec(pixels, (1, side, side, 3), &device)?.permute((0, 3, 1, 2))?;
-        let posterior = unimix_probs(&m.wm.tokenizer.encode(&frame)?, c.unimix)?;
-        let z = straight_through_sample(&posterior, &mut self.rng)?
-            .reshape((1, 1, c.tokenizer.latent()))?
-            .detach();
+        let z =
+            m.wm.posterior_sample(&self.obs.bev, &mut self.rng)?
+                .unsqueeze(1)?;
         let action = match &m.actor {
             Some(actor) => {
                 // h_{t−1}: the context of previous tokens (zeros at the episode's start).

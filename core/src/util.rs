@@ -11,6 +11,24 @@ pub fn unit(angle: f64) -> DVec2 {
 }
 
 /// A uniform sample from [lo, hi) built from the top 53 bits of one `u64`.
+/// Median milliseconds of `reps` runs of `f` after one warm-up run, timed with the clock
+/// `now_ms` (the caller's: std's `Instant` does not exist on wasm32-unknown-unknown).
+pub fn median_ms<E>(
+    reps: usize,
+    now_ms: &dyn Fn() -> f64,
+    mut f: impl FnMut() -> Result<(), E>,
+) -> Result<f64, E> {
+    f()?;
+    let mut times = Vec::with_capacity(reps.max(1));
+    for _ in 0..reps.max(1) {
+        let t0 = now_ms();
+        f()?;
+        times.push(now_ms() - t0);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times[times.len() / 2])
+}
+
 /// A standard normal draw: Box–Muller on two uniforms of `rng` (libm, so identical in wasm).
 pub fn standard_normal(rng: &mut impl RngCore) -> f64 {
     let u1 = uniform(rng, f64::MIN_POSITIVE, 1.0);

@@ -98,6 +98,27 @@ fn candle_transpose(x: &Tensor, w: &Tensor, b: &Tensor, c: &Case) -> Tensor {
         .unwrap()
 }
 
+/// Same shape, forward within 1e-5 and every gradient within 1e-4 (relative to the largest).
+fn assert_same(
+    what: &str,
+    (y, g): (&Tensor, &[Tensor; 3]),
+    (y_ref, g_ref): (&Tensor, &[Tensor; 3]),
+) {
+    assert_eq!(y.dims(), y_ref.dims(), "{what}");
+    assert!(
+        rel_diff(y, y_ref) < 1e-5,
+        "{what}: forward {}",
+        rel_diff(y, y_ref)
+    );
+    for (name, (a, r)) in ["input", "weight", "bias"].iter().zip(g.iter().zip(g_ref)) {
+        assert!(
+            rel_diff(a, r) < 1e-4,
+            "{what}: {name} gradient {}",
+            rel_diff(a, r)
+        );
+    }
+}
+
 #[test]
 fn conv2d_matches_candle_forward_and_backward() {
     for (i, c) in CASES.iter().enumerate() {
@@ -117,19 +138,7 @@ fn conv2d_matches_candle_forward_and_backward() {
             seed + 3,
         );
         let (y_ref, g_ref) = grads(|x, w, b| candle_conv(x, w, b, c), &x, &w, &b, seed + 3);
-        assert_eq!(y.dims(), y_ref.dims(), "case {i}");
-        assert!(
-            rel_diff(&y, &y_ref) < 1e-5,
-            "case {i}: forward {}",
-            rel_diff(&y, &y_ref)
-        );
-        for (name, (a, r)) in ["input", "weight", "bias"].iter().zip(g.iter().zip(&g_ref)) {
-            assert!(
-                rel_diff(a, r) < 1e-4,
-                "case {i}: {name} gradient {}",
-                rel_diff(a, r)
-            );
-        }
+        assert_same(&format!("case {i}"), (&y, &g), (&y_ref, &g_ref));
     }
 }
 
@@ -160,19 +169,7 @@ fn conv_transpose2d_matches_candle_forward_and_backward() {
             seed + 3,
         );
         let (y_ref, g_ref) = grads(|x, w, b| candle_transpose(x, w, b, c), &x, &w, &b, seed + 3);
-        assert_eq!(y.dims(), y_ref.dims(), "case {i}");
-        assert!(
-            rel_diff(&y, &y_ref) < 1e-5,
-            "case {i}: forward {}",
-            rel_diff(&y, &y_ref)
-        );
-        for (name, (a, r)) in ["input", "weight", "bias"].iter().zip(g.iter().zip(&g_ref)) {
-            assert!(
-                rel_diff(a, r) < 1e-4,
-                "case {i}: {name} gradient {}",
-                rel_diff(a, r)
-            );
-        }
+        assert_same(&format!("case {i}"), (&y, &g), (&y_ref, &g_ref));
     }
 }
 
@@ -327,17 +324,8 @@ fn linear_matches_candle_forward_and_backward() {
         };
         let (y, g) = grads(|x, w, b| conv::linear(x, w, b).unwrap(), &x, &w, &b, 44);
         let (y_ref, g_ref) = grads(candle, &x, &w, &b, 44);
-        assert!(
-            rel_diff(&y, &y_ref) < 1e-5,
-            "{rows}×{inputs}→{outputs}: forward"
-        );
-        for (name, (a, r)) in ["input", "weight", "bias"].iter().zip(g.iter().zip(&g_ref)) {
-            assert!(
-                rel_diff(a, r) < 1e-4,
-                "{rows}×{inputs}→{outputs}: {name} gradient {}",
-                rel_diff(a, r)
-            );
-        }
+        let what = format!("{rows}×{inputs}→{outputs}");
+        assert_same(&what, (&y, &g), (&y_ref, &g_ref));
     }
     let x = random(&[2, 3], 1);
     assert!(conv::linear(&x, &random(&[4, 5], 2), &random(&[4], 3)).is_err());

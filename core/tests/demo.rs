@@ -1,40 +1,13 @@
 //! The demo session: exported-layout weights from bytes, ticks with the real and imagined
 //! frames and θ̂, and clear errors for truncated or missing weights.
 
-use candle_core::Device;
-use dynadreamer_core::agent::AgentConfig;
-use dynadreamer_core::demo::{ModelCard, Models, Session};
-use dynadreamer_core::egodyn::{EgoDynConfig, EgoDynamics, Normaliser};
-use dynadreamer_core::nn::Params;
-use dynadreamer_core::wm::model::{WmConfig, WorldModel};
+use dynadreamer_core::demo::{seeded_weights, ModelCard, Models, Session};
 
 /// Seeded smoke networks in the layout `dynadreamer export` writes.
 fn exported() -> (ModelCard, Vec<u8>, Vec<u8>, Vec<u8>) {
-    let card = ModelCard {
-        wm: WmConfig::smoke(),
-        agent: AgentConfig::smoke(),
-        egodyn: Some(EgoDynConfig::smoke()),
-        scenario: "urban".into(),
-        env_steps: 0,
-    };
-    let dev = Device::Cpu;
-    let wm_params = Params::seeded(1, &dev);
-    WorldModel::new(&wm_params, card.wm.clone()).unwrap();
-    let agent_params = Params::seeded(2, &dev);
-    let inputs = card.wm.tokenizer.latent() + card.wm.width;
-    dynadreamer_core::agent::Agent::new(agent_params.clone(), card.agent.clone(), inputs).unwrap();
-    let ego = EgoDynamics::new(
-        EgoDynConfig::smoke(),
-        Normaliser::from_fleet([5.0, 0.3, 1.0, 1.5, 0.15, 0.5]),
-        &dev,
-    )
-    .unwrap();
-    (
-        card,
-        wm_params.to_safetensors(Vec::new()).unwrap(),
-        agent_params.to_safetensors(Vec::new()).unwrap(),
-        ego.to_safetensors().unwrap(),
-    )
+    let card = ModelCard::smoke();
+    let w = seeded_weights(&card, 1).unwrap();
+    (card, w.wm, w.actor, w.egodyn.unwrap())
 }
 
 #[test]

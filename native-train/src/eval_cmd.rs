@@ -77,24 +77,21 @@ pub fn load_run(run: &Path) -> Result<TrainedRun> {
             .with_context(|| format!("{} is not a run folder", run.display()))?,
     )?;
     let dir = run.join("checkpoint");
-    let state: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(dir.join("state.json"))
-            .with_context(|| format!("{} has no checkpoint", run.display()))?,
-    )?;
-    let env_steps = state["env_steps"].as_u64().unwrap_or(0) as usize;
+    let state = crate::train_cmd::read_state(&dir)
+        .with_context(|| format!("{} has no readable checkpoint", run.display()))?;
+    let env_steps = state.env_steps;
     let device = Device::Cpu;
     let load = |name: &str| -> Result<Params> {
-        let bytes = std::fs::read(dir.join(name))?;
-        let tensors = candle_core::safetensors::load_buffer(&bytes, &device)
-            .with_context(|| format!("{name} is truncated or not safetensors"))?;
-        Ok(Params::loaded(tensors, &device))
+        Ok(Params::loaded(
+            crate::train_cmd::read_safetensors(&dir.join(name))?,
+            &device,
+        ))
     };
     let wm = WorldModel::new(&load("wm.safetensors")?, config.wm.clone())?;
     let inputs = config.wm.tokenizer.latent() + config.wm.width;
     let agent = Agent::from_loaded(load("agent.safetensors")?, config.agent.clone(), inputs)?;
-    let ego = match state["egodyn"].as_array() {
-        Some(e) => {
-            let ego_config = serde_json::from_value(e[0].clone())?;
+    let ego = match state.egodyn {
+        Some((ego_config, ..)) => {
             let bytes = std::fs::read(dir.join("egodyn.safetensors"))?;
             Some(EgoDynamics::from_safetensors(ego_config, &bytes, &device)?)
         }
@@ -128,10 +125,7 @@ fn evaluate_condition(
     let c = &run.config;
     let scenario = Scenario::parse(&c.run.scenario).map_err(anyhow::Error::msg)?;
     let image = c.wm.tokenizer.image;
-    let mut env_config = EnvConfig::new(scenario);
-    env_config.render = true;
-    env_config.bev_size = image;
-    let mut env = DrivingEnv::new(env_config)?;
+    let mut env = DrivingEnv::new(EnvConfig::new(scenario).with_bev_size(image))?;
     let options = ResetOptions {
         vehicle: condition_vehicle(condition)?,
         randomise: true,

@@ -92,16 +92,9 @@ pub fn matmul_peak(device: &Device) -> Result<f64> {
 }
 
 /// Median milliseconds of `reps` runs of `f` after one warm-up run.
-pub fn median_ms(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
-    f()?;
-    let mut times = Vec::with_capacity(reps);
-    for _ in 0..reps.max(1) {
-        let t0 = Instant::now();
-        f()?;
-        times.push(t0.elapsed().as_secs_f64() * 1e3);
-    }
-    times.sort_by(f64::total_cmp);
-    Ok(times[times.len() / 2])
+pub fn median_ms(reps: usize, f: impl FnMut() -> Result<()>) -> Result<f64> {
+    let start = Instant::now();
+    dynadreamer_core::util::median_ms(reps, &|| start.elapsed().as_secs_f64() * 1e3, f)
 }
 
 pub fn bench_conv(batch: usize, reps: usize) -> Result<ConvBench> {

@@ -21,7 +21,6 @@ use dynadreamer_core::nn::Params;
 use dynadreamer_core::optim::{clip_scale, grad_norm, Adam};
 use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario, VehicleChoice};
 use dynadreamer_core::util::standard_normal;
-use dynadreamer_core::wm::dist::{straight_through_sample, unimix_probs};
 use dynadreamer_core::wm::model::{ContextInput, WarmUp, WmConfig, WmVariant, WorldModel};
 use dynadreamer_core::wm::transformer::KvCache;
 use rand::SeedableRng;
@@ -192,13 +191,7 @@ impl Pilot<'_> {
             }
             None => None,
         };
-        let side = c.tokenizer.image;
-        let pixels: Vec<f32> = bev.iter().map(|&p| p as f32 / 255.0).collect();
-        let frame = Tensor::from_vec(pixels, (1, side, side, 3), &device)?.permute((0, 3, 1, 2))?;
-        let posterior = unimix_probs(&self.wm.tokenizer.encode(&frame)?, c.unimix)?;
-        let z = straight_through_sample(&posterior, wm_rng)?
-            .reshape((1, c.tokenizer.latent()))?
-            .detach();
+        let z = self.wm.posterior_sample(bev, wm_rng)?;
         let features = Tensor::cat(&[&z, &driver.hidden], 1)?;
         let a = self
             .agent
@@ -288,8 +281,8 @@ pub struct TrainSummary {
 /// Everything of a run that is not a weight, a moment or the replay: counters, streams, the
 /// return normaliser, time spent (`checkpoint/state.json`).
 #[derive(Clone, Debug, Serialize, Deserialize)]
-struct LoopState {
-    env_steps: usize,
+pub(crate) struct LoopState {
+    pub(crate) env_steps: usize,
     updates: usize,
     episode: u64,
     returns: Vec<f64>,
@@ -308,7 +301,7 @@ struct LoopState {
     agent_updates: usize,
     /// The ego-dynamics trainer, once created: its config (with the scales it fixed), update
     /// count, sampler stream and Adam step.
-    egodyn: Option<(EgoDynConfig, usize, ChaCha8Rng, usize)>,
+    pub(crate) egodyn: Option<(EgoDynConfig, usize, ChaCha8Rng, usize)>,
 }
 
 fn write_safetensors(path: &Path, tensors: Vec<(String, Tensor)>) -> Result<()> {
@@ -317,7 +310,7 @@ fn write_safetensors(path: &Path, tensors: Vec<(String, Tensor)>) -> Result<()> 
     Ok(())
 }
 
-fn read_safetensors(path: &Path) -> Result<std::collections::HashMap<String, Tensor>> {
+pub(crate) fn read_safetensors(path: &Path) -> Result<std::collections::HashMap<String, Tensor>> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
         .with_context(|| format!("{} is truncated or not safetensors", path.display()))
@@ -397,10 +390,15 @@ struct Restored {
     egodyn: Option<Vec<u8>>,
 }
 
-fn read_checkpoint(dir: &Path) -> Result<Restored> {
+/// A checkpoint's `state.json`.
+pub(crate) fn read_state(dir: &Path) -> Result<LoopState> {
     let state_path = dir.join("state.json");
-    let state: LoopState = serde_json::from_slice(&std::fs::read(&state_path)?)
-        .with_context(|| format!("{}: truncated or invalid", state_path.display()))?;
+    serde_json::from_slice(&std::fs::read(&state_path)?)
+        .with_context(|| format!("{}: truncated or invalid", state_path.display()))
+}
+
+fn read_checkpoint(dir: &Path) -> Result<Restored> {
+    let state = read_state(dir)?;
     let replay_path = dir.join("replay.safetensors");
     let replay = Dataset::from_safetensors(&std::fs::read(&replay_path)?)
         .with_context(|| format!("{}", replay_path.display()))?;
@@ -471,10 +469,7 @@ pub fn train(
     };
     let device = Device::Cpu;
     let image = config.wm.tokenizer.image;
-    let mut env_config = EnvConfig::new(scenario);
-    env_config.render = true;
-    env_config.bev_size = image;
-    let mut env = DrivingEnv::new(env_config)?;
+    let mut env = DrivingEnv::new(EnvConfig::new(scenario).with_bev_size(image))?;
     let options = ResetOptions {
         vehicle: VehicleChoice::TrainPool,
         randomise: true,

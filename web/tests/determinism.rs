@@ -106,41 +106,12 @@ fn gemm_conv_matches_candle_in_wasm() {
 /// weight buffer and a bad vehicle are errors, not panics.
 #[wasm_bindgen_test]
 fn demo_runs_an_episode_and_rejects_bad_input() {
-    use dynadreamer_core::agent::{Agent, AgentConfig};
-    use dynadreamer_core::demo::ModelCard;
-    use dynadreamer_core::egodyn::{EgoDynConfig, EgoDynamics, Normaliser};
-    use dynadreamer_core::nn::Params;
-    use dynadreamer_core::wm::model::{WmConfig, WorldModel};
+    use dynadreamer_core::demo::{seeded_weights, ModelCard};
     use dynadreamer_web::Demo;
-    let dev = candle_core::Device::Cpu;
-    let card = ModelCard {
-        wm: WmConfig::smoke(),
-        agent: AgentConfig::smoke(),
-        egodyn: Some(EgoDynConfig::smoke()),
-        scenario: "urban".into(),
-        env_steps: 0,
-    };
-    let wm = Params::seeded(1, &dev);
-    WorldModel::new(&wm, card.wm.clone()).unwrap();
-    let agent = Params::seeded(2, &dev);
-    Agent::new(
-        agent.clone(),
-        card.agent.clone(),
-        card.wm.tokenizer.latent() + card.wm.width,
-    )
-    .unwrap();
-    let ego = EgoDynamics::new(
-        EgoDynConfig::smoke(),
-        Normaliser::from_fleet([5.0, 0.3, 1.0, 1.5, 0.15, 0.5]),
-        &dev,
-    )
-    .unwrap();
+    let card = ModelCard::smoke();
     let config = serde_json::to_string(&card).unwrap();
-    let (wm, agent, ego) = (
-        wm.to_safetensors(Vec::new()).unwrap(),
-        agent.to_safetensors(Vec::new()).unwrap(),
-        ego.to_safetensors().unwrap(),
-    );
+    let weights = seeded_weights(&card, 1).unwrap();
+    let (wm, agent, ego) = (weights.wm, weights.actor, weights.egodyn.unwrap());
     let mut demo = Demo::new(&config, &wm, Some(agent.clone()), Some(ego.clone())).unwrap();
     assert!(demo.step().is_err(), "step before reset is an error");
     assert!(demo.reset("urban", "Batmobile", 1, 4).is_err());

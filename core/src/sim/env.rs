@@ -134,6 +134,13 @@ impl EnvConfig {
             max_lateral_deviation: 2.5,
         }
     }
+
+    /// The same config rendering `size` × `size` BEV frames.
+    pub fn with_bev_size(mut self, size: usize) -> Self {
+        self.render = true;
+        self.bev_size = size;
+        self
+    }
 }
 
 /// Error from the environment API.

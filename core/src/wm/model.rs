@@ -289,6 +289,20 @@ impl WorldModel {
         )
     }
 
+    /// z ~ posterior of one BEV (RGB u8, side × side × 3, as the simulator renders it), detached,
+    /// (1, latent): what acting in the real world feeds the sequence model.
+    pub fn posterior_sample(&self, bev: &[u8], rng: &mut ChaCha8Rng) -> Result<Tensor> {
+        let c = &self.config.tokenizer;
+        let side = c.image;
+        let pixels: Vec<f32> = bev.iter().map(|&p| p as f32 / 255.0).collect();
+        let frame = Tensor::from_vec(pixels, (1, side, side, 3), &candle_core::Device::Cpu)?
+            .permute((0, 3, 1, 2))?;
+        let posterior = unimix_probs(&self.tokenizer.encode(&frame)?, self.config.unimix)?;
+        Ok(straight_through_sample(&posterior, rng)?
+            .reshape((1, c.latent()))?
+            .detach())
+    }
+
     /// Predicted reward (symexp of the two-hot mean) and continuation probability from h.
     pub fn reward_and_continue(&self, h: &Tensor) -> Result<(Tensor, Tensor)> {
         let reward = self.two_hot.decode_logits(&self.reward_head.forward(h)?)?;

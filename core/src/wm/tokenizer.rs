@@ -208,19 +208,8 @@ pub fn speed(
         .collect();
     let images = Tensor::from_vec(pixels, (batch, 3, side, side), &device)?;
     let latent = (tok.encode(&images)?.flatten_from(1)? * 0.1)?.detach();
-    let median = |f: &dyn Fn() -> Result<()>| -> Result<f64> {
-        f()?;
-        let mut times = Vec::with_capacity(reps.max(1));
-        for _ in 0..reps.max(1) {
-            let t0 = now_ms();
-            f()?;
-            times.push(now_ms() - t0);
-        }
-        times.sort_by(f64::total_cmp);
-        Ok(times[times.len() / 2])
-    };
-    let decode_ms = median(&|| tok.decode(&latent).map(drop))?;
-    let train_step_ms = median(&|| {
+    let decode_ms = crate::util::median_ms(reps, now_ms, || tok.decode(&latent).map(drop))?;
+    let train_step_ms = crate::util::median_ms(reps, now_ms, || {
         let z = tok.encode(&images)?.flatten_from(1)?;
         let loss = tok.reconstruction_loss(&tok.decode(&z)?, &images)?;
         loss.backward().map(drop)
