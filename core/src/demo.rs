@@ -15,9 +15,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agent::actor::{clip_action, Actor};
+use crate::agent::actor::Actor;
+use crate::agent::pilot::{Driver, Pilot};
 use crate::agent::AgentConfig;
-use crate::egodyn::online::OnlineIdentifier;
 use crate::egodyn::{EgoDynConfig, EgoDynamics};
 use crate::nn::Params;
 use crate::sim::env::{
@@ -25,7 +25,8 @@ use crate::sim::env::{
 };
 use crate::sim::expert::Expert;
 use crate::sim::task::{EndEvent, RewardTerms};
-use crate::wm::model::{ContextInput, WarmUp, WmConfig, WmVariant, WorldModel};
+use crate::wm::model::{WmConfig, WmVariant, WorldModel};
+use crate::wm::tokenizer::Tokenizer;
 
 fn fail<T>(message: String) -> Result<T> {
     Err(candle_core::Error::Msg(message))
@@ -168,17 +169,74 @@ pub struct Tick {
     pub step: u32,
     /// The real BEV, RGB u8, side × side × 3.
     pub bev: Vec<u8>,
-    /// The world model's imagined BEV frames for the next `horizon` steps (RGB u8 each).
+    /// The world model's imagined BEV frames for the next `horizon` steps (RGB u8 each); empty
+    /// when the session leaves decoding to a `FrameDecoder` elsewhere.
     pub imagined: Vec<Vec<u8>>,
+    /// The imagined latents, `horizon` × latent, when decoding is left to the caller.
+    pub imagined_latents: Vec<f32>,
     pub theta_hat: Option<[f32; 7]>,
     pub theta_true: [f32; 7],
-    /// x_t = [vx, vy, ax, ay, ω, ω̇].
+    /// x_{t+1} = [vx, vy, ax, ay, ω, ω̇] after this tick's step.
     pub ego: [f64; 6],
+    /// The ego-dynamics predictor's x̂_{t+1} from (ψ_t, x_t, a_t; θ̂_t), beside `ego`.
+    pub ego_predicted: Option<[f32; 6]>,
     pub action: [f32; 2],
     pub reward: f64,
     pub reward_terms: RewardTerms,
     pub end: Option<EndEvent>,
     pub vehicle: String,
+    /// Where the tick's time went (zeros without a clock, see `Session::set_clock`).
+    pub timing: TickTiming,
+}
+
+/// Milliseconds of one tick by phase.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TickTiming {
+    /// The ego-dynamics encoder's step (ψ_t, θ̂_t).
+    pub identify: f64,
+    /// The posterior sample z_t of the real BEV.
+    pub encode: f64,
+    /// h_{t−1} over the recent context and the actor's action.
+    pub act: f64,
+    /// The prior rollout `horizon` steps ahead (transformer, prior, actor).
+    pub imagine: f64,
+    /// Decoding the imagined latents to BEV frames.
+    pub decode: f64,
+    /// The simulator step and its BEV rendering.
+    pub env: f64,
+}
+
+impl TickTiming {
+    fn phases_mut(&mut self) -> [&mut f64; 6] {
+        [
+            &mut self.identify,
+            &mut self.encode,
+            &mut self.act,
+            &mut self.imagine,
+            &mut self.decode,
+            &mut self.env,
+        ]
+    }
+
+    pub fn total(&self) -> f64 {
+        let mut copy = *self;
+        copy.phases_mut().iter().map(|p| **p).sum()
+    }
+
+    /// Adds `other`'s phases to these.
+    pub fn accumulate(&mut self, mut other: TickTiming) {
+        for (a, b) in self.phases_mut().into_iter().zip(other.phases_mut()) {
+            *a += *b;
+        }
+    }
+
+    /// Every phase times `k` (a sum into a mean).
+    pub fn scaled(mut self, k: f64) -> Self {
+        for p in self.phases_mut() {
+            *p *= k;
+        }
+        self
+    }
 }
 
 /// A demo episode.
@@ -188,14 +246,15 @@ pub struct Session {
     obs: Observation,
     info: Info,
     expert: Expert,
-    identifier: OnlineIdentifier,
-    previous_action: [f32; 2],
-    /// (z, a, ψ) tokens of the episode, each (1, 1, ·).
-    tokens: Vec<(Tensor, Tensor, Option<Tensor>)>,
-    theta_hat: Option<[f32; 7]>,
+    driver: Driver,
     rng: ChaCha8Rng,
     pub horizon: usize,
+    /// Decode the imagined latents inside `tick` (else `Tick::imagined_latents` carries them to
+    /// a `FrameDecoder`, e.g. in other web workers, so decoding runs beside the next tick).
+    pub decode_inline: bool,
     ended: bool,
+    /// Milliseconds since some origin; core has no clock of its own (wasm has none).
+    clock: Option<Box<dyn Fn() -> f64>>,
 }
 
 impl Session {
@@ -220,20 +279,29 @@ impl Session {
         let (obs, info) = env
             .reset(seed, &options)
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let driver = Driver::new(models.card.wm.width, &Device::Cpu)?;
         Ok(Self {
             models,
             env,
             obs,
             info,
             expert: Expert::new(),
-            identifier: OnlineIdentifier::new(),
-            previous_action: [0.0; 2],
-            tokens: Vec::new(),
-            theta_hat: None,
+            driver,
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0xd3_40),
             horizon,
+            decode_inline: true,
             ended: false,
+            clock: None,
         })
+    }
+
+    /// Times each tick's phases with `clock` (milliseconds).
+    pub fn set_clock(&mut self, clock: impl Fn() -> f64 + 'static) {
+        self.clock = Some(Box::new(clock));
+    }
+
+    fn now(&self) -> f64 {
+        self.clock.as_ref().map_or(0.0, |c| c())
     }
 
     pub fn models(&self) -> &Models {
@@ -245,128 +313,144 @@ impl Session {
         self.models
     }
 
-    /// Advances one step: identify, encode, act, imagine `horizon` frames ahead, step the car.
+    /// Advances one step as training-time acting does (`agent::pilot`): identify, encode, act,
+    /// feed the token; then imagine `horizon` frames ahead of it and step the car.
     pub fn tick(&mut self) -> Result<Tick> {
         if self.ended {
             return fail("the episode has ended: start a new one".into());
         }
-        let m = &self.models;
-        let c = &m.wm.config;
-        let device = Device::Cpu;
-        let state = self.info.ego.to_array().map(|x| x as f32);
-        let psi = match &m.ego {
-            Some(ego) => {
-                let id = self.identifier.push(ego, state, self.previous_action)?;
-                self.theta_hat = Some(id.theta_hat);
-                Some(Tensor::from_vec(id.psi, (1, 1, c.context), &device)?)
-            }
-            None => None,
+        let mut timing = TickTiming::default();
+        let mut mark = self.now();
+        let clock = &self.clock;
+        let mut lap = |phase: &mut f64| {
+            let now = clock.as_ref().map_or(0.0, |c| c());
+            *phase = now - mark;
+            mark = now;
         };
-        let z =
-            m.wm.posterior_sample(&self.obs.bev, &mut self.rng)?
-                .unsqueeze(1)?;
+        let m = &self.models;
+        // Without actor weights the expert drives; the pilot still feeds the world model.
+        let pilot = Pilot {
+            wm: &m.wm,
+            actor: m.actor.as_ref(),
+            ego: m.ego.as_ref(),
+        };
+        let state = self.info.ego.to_array().map(|x| x as f32);
+        let psi = pilot.identify(&mut self.driver, state)?;
+        lap(&mut timing.identify);
+        let seen = pilot.encode(psi, &self.obs.bev, &mut self.rng)?;
+        lap(&mut timing.encode);
         let action = match &m.actor {
-            Some(actor) => {
-                // h_{t−1}: the context of previous tokens (zeros at the episode's start).
-                let hidden = match self.context(self.tokens.len())? {
-                    Some((zs, acts, psis)) => {
-                        let tokens = m.wm.embed(&zs, &acts, psis.as_ref())?;
-                        let h =
-                            m.wm.sequence(&tokens, psis.as_ref(), &mut Default::default())?;
-                        h.narrow(1, h.dim(1)? - 1, 1)?.squeeze(1)?
-                    }
-                    None => Tensor::zeros((1, c.width), candle_core::DType::F32, &device)?,
-                };
-                let features = Tensor::cat(&[&z.squeeze(1)?, &hidden], 1)?;
-                let a = clip_action(&actor.dist(&features)?.mean)?.to_vec2::<f32>()?;
-                [a[0][0], a[0][1]]
-            }
+            Some(_) => pilot.choose(&self.driver, &seen, false, &mut self.rng)?,
             None => {
                 let a = self.expert.act(&mut self.env);
                 [a.acc() as f32, a.steer() as f32]
             }
         };
-        let a_t = Tensor::from_slice(&action, (1, 1, 2), &device)?;
-        self.tokens.push((z, a_t, psi));
-        let imagined = self.imagine()?;
+        let ego_predicted = match (&m.ego, &seen.psi, self.driver.theta_hat) {
+            (Some(ego), Some(psi), Some(theta)) => {
+                let device = Device::Cpu;
+                let next = ego.predict(
+                    &psi.squeeze(1)?,
+                    &Tensor::from_slice(&state, (1, 6), &device)?,
+                    &Tensor::from_slice(&action, (1, 2), &device)?,
+                    &Tensor::from_slice(&theta, (1, 7), &device)?,
+                )?;
+                let v = next.flatten_all()?.to_vec1::<f32>()?;
+                Some([v[0], v[1], v[2], v[3], v[4], v[5]])
+            }
+            _ => None,
+        };
+        pilot.advance(&mut self.driver, seen, action)?;
+        lap(&mut timing.act);
+        let latents = match pilot.imagine(&self.driver, self.horizon, &mut self.rng)? {
+            Some(out) if self.horizon > 0 => out.latents,
+            _ => Vec::new(),
+        };
+        lap(&mut timing.imagine);
+        let (imagined, imagined_latents) = match (latents.is_empty(), self.decode_inline) {
+            (true, _) => (Vec::new(), Vec::new()),
+            (false, true) => (
+                decode_frames(&m.wm.tokenizer, &Tensor::cat(&latents, 0)?)?,
+                Vec::new(),
+            ),
+            (false, false) => (
+                Vec::new(),
+                Tensor::cat(&latents, 0)?.flatten_all()?.to_vec1()?,
+            ),
+        };
+        lap(&mut timing.decode);
         let bev = std::mem::take(&mut self.obs.bev);
         let step = self
             .env
             .step([action[0] as f64, action[1] as f64])
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-        self.previous_action = action;
+        lap(&mut timing.env);
         self.obs = step.obs;
-        let theta = &self.info.theta;
         let tick = Tick {
             step: step.info.step,
             bev,
             imagined,
-            theta_hat: self.theta_hat,
-            theta_true: crate::egodyn::theta_f32(theta),
+            imagined_latents,
+            theta_hat: self.driver.theta_hat,
+            theta_true: crate::egodyn::theta_f32(&self.info.theta),
             ego: step.info.ego.to_array(),
+            ego_predicted,
             action,
             reward: step.reward,
             reward_terms: step.info.reward_terms,
             end: step.info.end,
             vehicle: self.info.vehicle.clone(),
+            timing,
         };
         self.ended = step.info.end.is_some();
         self.info = step.info;
         Ok(tick)
     }
+}
 
-    /// The last `K_ctx` (at most) tokens before index `upto`, stacked along time.
-    fn context(&self, upto: usize) -> Result<Option<(Tensor, Tensor, Option<Tensor>)>> {
-        let k = 8.min(self.models.wm.config.seq_len);
-        if upto == 0 {
-            return Ok(None);
-        }
-        let recent = &self.tokens[upto.saturating_sub(k)..upto];
-        let zs: Vec<Tensor> = recent.iter().map(|t| t.0.clone()).collect();
-        let acts: Vec<Tensor> = recent.iter().map(|t| t.1.clone()).collect();
-        let psis: Option<Vec<Tensor>> = recent.iter().map(|t| t.2.clone()).collect();
-        Ok(Some((
-            Tensor::cat(&zs, 1)?,
-            Tensor::cat(&acts, 1)?,
-            psis.map(|p| Tensor::cat(&p, 1)).transpose()?,
-        )))
+/// Latents (count, latent) to RGB u8 frames (side × side × 3 each), in one decoder batch.
+fn decode_frames(tokenizer: &Tokenizer, latents: &Tensor) -> Result<Vec<Vec<u8>>> {
+    let frames = tokenizer.decode(latents)?;
+    let side = tokenizer.config.image;
+    let rgb = frames
+        .clamp(0f32, 1f32)?
+        .permute((0, 2, 3, 1))?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    Ok(rgb
+        .chunks(side * side * 3)
+        .map(|f| f.iter().map(|v| (v * 255.0).round() as u8).collect())
+        .collect())
+}
+
+/// The world model's BEV decoder alone, for decoding a session's imagined latents elsewhere
+/// (the page runs it in its own workers).
+pub struct FrameDecoder {
+    tokenizer: Tokenizer,
+}
+
+impl FrameDecoder {
+    /// The tokenizer of exported world-model weights (`wm.safetensors`) built as `card` says.
+    pub fn from_bytes(card: &ModelCard, wm: &[u8]) -> Result<Self> {
+        let params = Params::loaded(load(wm, "world-model")?, &Device::Cpu);
+        Ok(Self {
+            tokenizer: Tokenizer::new(&params.pp("tokenizer"), card.wm.tokenizer.clone())?,
+        })
     }
 
-    /// `horizon` frames from the prior, starting from the episode's recent tokens, ψ held at its
-    /// current value and the actor (or the last action) choosing the imagined actions.
-    fn imagine(&mut self) -> Result<Vec<Vec<u8>>> {
-        if self.horizon == 0 {
-            return Ok(Vec::new());
+    /// `latents`, count × latent floats (as `Tick::imagined_latents`), to RGB u8 frames.
+    pub fn decode(&self, latents: &[f32]) -> Result<Vec<Vec<u8>>> {
+        let width = self.tokenizer.config.latent();
+        if latents.is_empty() || !latents.len().is_multiple_of(width) {
+            return fail(format!(
+                "decoder: {} floats are not a whole number of latents of {width}",
+                latents.len()
+            ));
         }
-        let Some((zs, acts, psis)) = self.context(self.tokens.len())? else {
-            return Ok(Vec::new());
-        };
-        let m = &self.models;
-        let last = self.previous_action;
-        let out = m.wm.imagine(
-            WarmUp {
-                context: ContextInput::Latents(&zs),
-                actions: &acts,
-                psi: psis.as_ref(),
-            },
-            self.horizon,
-            &mut self.rng,
-            |h, z| match &m.actor {
-                Some(actor) => clip_action(&actor.dist(&Tensor::cat(&[z, h], 1)?)?.mean),
-                None => Tensor::from_slice(&last, (1, 2), h.device()),
-            },
-            |p, _a, _alive| Ok(p.clone()),
-        )?;
-        let frames = m.wm.tokenizer.decode(&Tensor::cat(&out.latents, 0)?)?;
-        let side = m.wm.config.tokenizer.image;
-        let rgb = frames
-            .clamp(0f32, 1f32)?
-            .permute((0, 2, 3, 1))?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
-        Ok(rgb
-            .chunks(side * side * 3)
-            .map(|f| f.iter().map(|v| (v * 255.0).round() as u8).collect())
-            .collect())
+        let count = latents.len() / width;
+        decode_frames(
+            &self.tokenizer,
+            &Tensor::from_slice(latents, (count, width), &Device::Cpu)?,
+        )
     }
 }

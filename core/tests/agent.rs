@@ -122,6 +122,7 @@ fn agent_learns_a_one_step_bandit() {
     let target = [0.5f32, -0.3];
     let distance = |agent: &Agent, rng: &mut ChaCha8Rng| {
         let a = agent
+            .actor()
             .act(&features, rng, false)
             .unwrap()
             .to_vec2::<f32>()
@@ -134,7 +135,7 @@ fn agent_learns_a_one_step_bandit() {
     let before = distance(&agent, &mut rng);
     let mut last = None;
     for _ in 0..400 {
-        let sample = agent.act(&features, &mut rng, true).unwrap();
+        let sample = agent.actor().act(&features, &mut rng, true).unwrap();
         // `act` clips; the bandit scores the clipped action, REINFORCE the same sample.
         let a = sample.to_vec2::<f32>().unwrap();
         let r: Vec<f32> = a

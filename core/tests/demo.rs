@@ -72,3 +72,33 @@ fn bad_weights_are_errors_that_say_what_is_wrong() {
     )
     .is_err());
 }
+
+/// Decoding elsewhere (the page's decoder workers) gives the very frames the session decodes
+/// inline: same seed, same latents, same pixels.
+#[test]
+fn frame_decoder_matches_inline_decoding() {
+    use dynadreamer_core::demo::FrameDecoder;
+    let (card, wm, actor, ego) = exported();
+    let decoder = FrameDecoder::from_bytes(&card, &wm).unwrap();
+    let session = |inline: bool| {
+        let models = Models::from_bytes(card.clone(), &wm, Some(&actor), Some(&ego)).unwrap();
+        let mut s = Session::new(models, "urban", "Fusorosa", 5, 3).unwrap();
+        s.decode_inline = inline;
+        s
+    };
+    let (mut inline, mut elsewhere) = (session(true), session(false));
+    for _ in 0..6 {
+        let a = inline.tick().unwrap();
+        let b = elsewhere.tick().unwrap();
+        assert!(b.imagined.is_empty() && a.imagined_latents.is_empty());
+        assert_eq!(a.bev, b.bev);
+        assert_eq!(a.action, b.action);
+        assert_eq!(b.imagined_latents.len(), 3 * card.wm.tokenizer.latent());
+        assert_eq!(decoder.decode(&b.imagined_latents).unwrap(), a.imagined);
+        if a.end.is_some() {
+            break;
+        }
+    }
+    let err = decoder.decode(&[0.5; 7]).err().unwrap().to_string();
+    assert!(err.contains("latents"), "{err}");
+}

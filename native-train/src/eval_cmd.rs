@@ -22,7 +22,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::train_cmd::{Driver, Pilot, TrainConfig};
+use crate::train_cmd::TrainConfig;
+use dynadreamer_core::agent::pilot::{Driver, Pilot};
 
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct StateMae {
@@ -132,7 +133,7 @@ fn evaluate_condition(
     };
     let pilot = Pilot {
         wm: &run.wm,
-        agent: &run.agent,
+        actor: Some(run.agent.actor()),
         ego: run.ego.as_ref(),
     };
     let mut wm_rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe7a1);

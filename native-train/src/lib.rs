@@ -1,6 +1,7 @@
 //! The `dynadreamer` command line: every subcommand is a function here returning its
 //! machine-readable result, so integration tests call the same code the binary runs.
 
+pub mod demo_cmd;
 pub mod egodyn_cmd;
 pub mod eval_cmd;
 pub mod export_cmd;

@@ -251,6 +251,25 @@ enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// The browser demo's session natively: ticks per second and milliseconds by phase.
+    Demo {
+        /// An export folder (`dynadreamer export`), e.g. www/weights.
+        #[arg(long, default_value = "www/weights")]
+        weights: std::path::PathBuf,
+        #[arg(long, default_value = "urban")]
+        scenario: String,
+        #[arg(long, default_value = "Microlino")]
+        vehicle: String,
+        /// Imagined frames per tick.
+        #[arg(long, default_value_t = 16)]
+        horizon: usize,
+        #[arg(long, default_value_t = 100)]
+        ticks: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
     /// Env steps per second on one thread, with and without BEV rendering.
     Sim {
         #[arg(long, default_value = "urban")]
@@ -467,6 +486,35 @@ fn main() -> Result<()> {
         Command::Export { run, out, half } => {
             let r = dynadreamer_train::export_cmd::export(&run, &out, half)?;
             println!("{}", serde_json::to_string_pretty(&r)?);
+        }
+        Command::Bench {
+            what:
+                BenchCommand::Demo {
+                    weights,
+                    scenario,
+                    vehicle,
+                    horizon,
+                    ticks,
+                    seed,
+                    json,
+                },
+        } => {
+            let r = dynadreamer_train::demo_cmd::bench_demo(
+                &weights, &scenario, &vehicle, horizon, ticks, seed,
+            )?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                let m = &r.mean;
+                println!(
+                    "demo, {vehicle} on {scenario}, {} imagined frames: {:.1} ticks/s over {} ticks ({} episodes)",
+                    r.horizon, r.ticks_per_sec, r.ticks, r.episodes
+                );
+                println!(
+                    "  ms per tick: identify {:.2}, encode {:.2}, act {:.2}, imagine {:.2}, decode {:.2}, env {:.2} (total {:.2})",
+                    m.identify, m.encode, m.act, m.imagine, m.decode, m.env, m.total()
+                );
+            }
         }
         Command::Bench {
             what: BenchCommand::Conv { batch, reps, json },

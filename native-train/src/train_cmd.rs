@@ -11,18 +11,17 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
+use dynadreamer_core::agent::pilot::{uses_psi, Driver, Pilot};
 use dynadreamer_core::agent::{Agent, AgentConfig};
 use dynadreamer_core::egodyn::data::Dataset;
-use dynadreamer_core::egodyn::online::OnlineIdentifier;
 use dynadreamer_core::egodyn::train::Trainer;
 use dynadreamer_core::egodyn::{EgoDynConfig, EgoDynamics, Normaliser};
 use dynadreamer_core::nn::Params;
 use dynadreamer_core::optim::{clip_scale, grad_norm, Adam};
 use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario, VehicleChoice};
 use dynadreamer_core::util::standard_normal;
-use dynadreamer_core::wm::model::{ContextInput, WarmUp, WmConfig, WmVariant, WorldModel};
-use dynadreamer_core::wm::transformer::KvCache;
+use dynadreamer_core::wm::model::{ContextInput, WarmUp, WmConfig, WorldModel};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -155,113 +154,6 @@ impl TrainConfig {
 }
 
 /// The world model's ψ source and the agent's inputs for a variant.
-fn uses_psi(variant: WmVariant) -> bool {
-    variant != WmVariant::Storm
-}
-
-/// The agent driving the car through the world model (Algorithm `alg:dd-combined`, acting):
-/// ψ_t of the real state x_t from the online identifier, z_t sampled from the posterior of the
-/// BEV, a_t from the actor on [z_t, h_{t−1}], and the token (z_t, a_t, ψ_t) into the KV cache.
-pub struct Pilot<'a> {
-    pub wm: &'a WorldModel,
-    pub agent: &'a Agent,
-    /// The ego-dynamics module, for variants whose world model reads ψ.
-    pub ego: Option<&'a EgoDynamics>,
-}
-
-impl Pilot<'_> {
-    /// a_t for the BEV `bev` (RGB u8) and ego state x_t; a sample when exploring, else the mean.
-    pub fn act(
-        &self,
-        driver: &mut Driver,
-        bev: &[u8],
-        state: [f32; 6],
-        explore: bool,
-        wm_rng: &mut ChaCha8Rng,
-        actor_rng: &mut ChaCha8Rng,
-    ) -> Result<[f32; 2]> {
-        let c = &self.wm.config;
-        let device = Device::Cpu;
-        let psi = match self.ego.filter(|_| uses_psi(c.variant)) {
-            Some(model) => {
-                let id = driver
-                    .identifier
-                    .push(model, state, driver.previous_action)?;
-                Some(Tensor::from_vec(id.psi, (1, 1, c.context), &device)?)
-            }
-            None => None,
-        };
-        let z = self.wm.posterior_sample(bev, wm_rng)?;
-        let features = Tensor::cat(&[&z, &driver.hidden], 1)?;
-        let a = self
-            .agent
-            .act(&features, actor_rng, explore)?
-            .to_vec2::<f32>()?;
-        let action = [a[0][0], a[0][1]];
-        let a_t = Tensor::from_slice(&action, (1, 1, 2), &device)?;
-        driver.advance(self.wm, z.unsqueeze(1)?, a_t, psi)?;
-        driver.previous_action = action;
-        Ok(action)
-    }
-}
-
-/// One episode's acting state: KV cache, tokens, h, the identifier's window.
-pub struct Driver {
-    cache: KvCache,
-    /// Tokens (z, a, ψ) of the episode so far, for rebuilding a full cache.
-    tokens: Vec<(Tensor, Tensor, Option<Tensor>)>,
-    /// h of the last token, (1, width); zeros before the first.
-    hidden: Tensor,
-    identifier: OnlineIdentifier,
-    previous_action: [f32; 2],
-}
-
-impl Driver {
-    pub fn new(width: usize, device: &Device) -> Result<Self> {
-        Ok(Self {
-            cache: KvCache::new(),
-            tokens: Vec::new(),
-            hidden: Tensor::zeros((1, width), DType::F32, device)?,
-            identifier: OnlineIdentifier::new(),
-            previous_action: [0.0; 2],
-        })
-    }
-}
-
-impl Driver {
-    /// Feeds the token (z_t, a_t, ψ_t), each (1, 1, ·); a full cache restarts from the most
-    /// recent half of the episode's tokens in one parallel pass.
-    fn advance(
-        &mut self,
-        wm: &WorldModel,
-        z: Tensor,
-        a: Tensor,
-        psi: Option<Tensor>,
-    ) -> Result<()> {
-        self.tokens.push((z.clone(), a.clone(), psi.clone()));
-        let limit = wm.config.seq_len;
-        let (zs, acts, psis) = if self.cache.len() + 1 > limit {
-            self.cache = KvCache::new();
-            let recent = &self.tokens[self.tokens.len() - limit / 2..];
-            let zs: Vec<Tensor> = recent.iter().map(|t| t.0.clone()).collect();
-            let acts: Vec<Tensor> = recent.iter().map(|t| t.1.clone()).collect();
-            let psis: Option<Vec<Tensor>> = recent.iter().map(|t| t.2.clone()).collect();
-            (
-                Tensor::cat(&zs, 1)?,
-                Tensor::cat(&acts, 1)?,
-                psis.map(|p| Tensor::cat(&p, 1)).transpose()?,
-            )
-        } else {
-            (z, a, psi)
-        };
-        let tokens = wm.embed(&zs, &acts, psis.as_ref())?;
-        let h = wm.sequence(&tokens, psis.as_ref(), &mut self.cache)?;
-        let last = h.dim(1)? - 1;
-        self.hidden = h.narrow(1, last, 1)?.squeeze(1)?.detach();
-        Ok(())
-    }
-}
-
 /// What the loop reports at the end.
 #[derive(Clone, Debug, Serialize)]
 pub struct TrainSummary {
@@ -579,7 +471,7 @@ pub fn train(
             let model = ego.as_ref().map(|t| &t.model);
             let pilot = Pilot {
                 wm: &wm,
-                agent: &agent,
+                actor: Some(agent.actor()),
                 ego: model,
             };
             pilot.act(

@@ -37,7 +37,8 @@ pub fn world_fingerprint(scenario: &str, seed: u32, steps: u32) -> Result<String
 
 #[wasm_bindgen]
 extern "C" {
-    #[wasm_bindgen(js_namespace = Date)]
+    /// Milliseconds with sub-millisecond resolution, in pages, workers and node alike.
+    #[wasm_bindgen(js_namespace = performance)]
     fn now() -> f64;
 }
 
@@ -80,6 +81,7 @@ fn rgba(rgb: &[u8]) -> Vec<u8> {
 pub struct Demo {
     models: Option<dynadreamer_core::demo::Models>,
     session: Option<dynadreamer_core::demo::Session>,
+    decode_inline: bool,
 }
 
 #[wasm_bindgen]
@@ -105,6 +107,7 @@ impl Demo {
         Ok(Demo {
             models: Some(models),
             session: None,
+            decode_inline: true,
         })
     }
 
@@ -133,8 +136,28 @@ impl Demo {
             horizon as usize,
         )
         .map_err(js)?;
+        let mut session = session;
+        session.set_clock(now);
+        session.decode_inline = self.decode_inline;
         self.session = Some(session);
         Ok(())
+    }
+
+    fn models(&self) -> Option<&dynadreamer_core::demo::Models> {
+        self.session
+            .as_ref()
+            .map(|s| s.models())
+            .or(self.models.as_ref())
+    }
+
+    /// Whether `step` decodes the imagined frames itself (the default) or hands back the
+    /// latents (`DemoTick.imaginedLatents`) for `FrameDecoder`s in other workers.
+    #[wasm_bindgen(js_name = setDecodeInline)]
+    pub fn set_decode_inline(&mut self, inline: bool) {
+        self.decode_inline = inline;
+        if let Some(session) = self.session.as_mut() {
+            session.decode_inline = inline;
+        }
     }
 
     /// One tick; an error (not a panic) before `reset` or after the episode ended.
@@ -144,18 +167,26 @@ impl Demo {
             .as_mut()
             .ok_or_else(|| js("call reset first"))?;
         let tick = session.tick().map_err(js)?;
-        Ok(DemoTick { tick })
+        let latent_width = session.models().card.wm.tokenizer.latent();
+        Ok(DemoTick { tick, latent_width })
+    }
+
+    /// The ego-dynamics head's θ̂ range: 7 lowest then 7 highest values (empty without it).
+    #[wasm_bindgen(js_name = thetaRange)]
+    pub fn theta_range(&self) -> Vec<f32> {
+        match self.models().and_then(|m| m.ego.as_ref()) {
+            Some(ego) => {
+                let (lo, hi) = ego.norm.theta_range();
+                lo.iter().chain(&hi).copied().collect()
+            }
+            None => Vec::new(),
+        }
     }
 
     /// Side of the BEV frames in pixels.
     #[wasm_bindgen(js_name = frameSize)]
     pub fn frame_size(&self) -> usize {
-        let models = self
-            .session
-            .as_ref()
-            .map(|s| s.models())
-            .or(self.models.as_ref());
-        models.map_or(0, |m| m.card.wm.tokenizer.image)
+        self.models().map_or(0, |m| m.card.wm.tokenizer.image)
     }
 }
 
@@ -163,6 +194,7 @@ impl Demo {
 #[wasm_bindgen]
 pub struct DemoTick {
     tick: dynadreamer_core::demo::Tick,
+    latent_width: usize,
 }
 
 #[wasm_bindgen]
@@ -177,9 +209,20 @@ impl DemoTick {
         self.tick.imagined.iter().flat_map(|f| rgba(f)).collect()
     }
 
+    /// Imagined frames of this tick, decoded here or not.
     #[wasm_bindgen(js_name = imaginedCount)]
     pub fn imagined_count(&self) -> usize {
-        self.tick.imagined.len()
+        let latent = self.tick.imagined_latents.len();
+        self.tick
+            .imagined
+            .len()
+            .max(latent / self.latent_width.max(1))
+    }
+
+    /// The imagined latents (count × latent), when the demo does not decode inline.
+    #[wasm_bindgen(js_name = imaginedLatents)]
+    pub fn imagined_latents(&self) -> Vec<f32> {
+        self.tick.imagined_latents.clone()
     }
 
     /// θ̂ = [m, Iz, lf, lr, Cf, Cr, δmax] (empty without an ego-dynamics module).
@@ -193,9 +236,18 @@ impl DemoTick {
         self.tick.theta_true.to_vec()
     }
 
-    /// x_t = [vx, vy, ax, ay, ω, ω̇].
+    /// x_{t+1} = [vx, vy, ax, ay, ω, ω̇] after the step.
     pub fn ego(&self) -> Vec<f64> {
         self.tick.ego.to_vec()
+    }
+
+    /// The ego-dynamics prediction x̂ of `ego` made before the step (empty without the module).
+    #[wasm_bindgen(js_name = egoPredicted)]
+    pub fn ego_predicted(&self) -> Vec<f32> {
+        self.tick
+            .ego_predicted
+            .map(|x| x.to_vec())
+            .unwrap_or_default()
     }
 
     pub fn action(&self) -> Vec<f32> {
@@ -230,7 +282,38 @@ impl DemoTick {
         self.tick.step
     }
 
+    /// Milliseconds of this tick by phase: [identify, encode, act, imagine, decode, env].
+    pub fn timing(&self) -> Vec<f64> {
+        let t = &self.tick.timing;
+        vec![t.identify, t.encode, t.act, t.imagine, t.decode, t.env]
+    }
+
     pub fn vehicle(&self) -> String {
         self.tick.vehicle.clone()
+    }
+}
+
+/// The world model's BEV decoder alone: decodes a `Demo`'s imagined latents in another worker.
+#[wasm_bindgen]
+pub struct FrameDecoder {
+    decoder: dynadreamer_core::demo::FrameDecoder,
+}
+
+#[wasm_bindgen]
+impl FrameDecoder {
+    /// From the export's config.json and wm.safetensors bytes.
+    #[wasm_bindgen(constructor)]
+    pub fn new(config: &str, wm: &[u8]) -> Result<FrameDecoder, JsError> {
+        let card: dynadreamer_core::demo::ModelCard =
+            serde_json::from_str(config).map_err(|e| js(format!("config.json: {e}")))?;
+        Ok(FrameDecoder {
+            decoder: dynadreamer_core::demo::FrameDecoder::from_bytes(&card, wm).map_err(js)?,
+        })
+    }
+
+    /// count × latent floats to count RGBA frames, one after the other.
+    pub fn decode(&self, latents: &[f32]) -> Result<Vec<u8>, JsError> {
+        let frames = self.decoder.decode(latents).map_err(js)?;
+        Ok(frames.iter().flat_map(|f| rgba(f)).collect())
     }
 }

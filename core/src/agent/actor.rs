@@ -47,6 +47,16 @@ impl Actor {
         })
     }
 
+    /// a ~ π(·|features), clipped, when exploring; else the mean (detached either way).
+    pub fn act(&self, features: &Tensor, rng: &mut ChaCha8Rng, explore: bool) -> Result<Tensor> {
+        let dist = self.dist(&features.detach())?;
+        if explore {
+            clip_action(&dist.sample(rng)?)
+        } else {
+            Ok(dist.mean.detach())
+        }
+    }
+
     /// The action distribution of features (B, inputs).
     pub fn dist(&self, features: &Tensor) -> Result<ActionDist> {
         let out = self.mlp.forward(features)?;

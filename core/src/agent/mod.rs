@@ -6,6 +6,7 @@
 
 pub mod actor;
 pub mod critic;
+pub mod pilot;
 pub mod returns;
 
 use candle_core::{Result, Tensor};
@@ -196,14 +197,9 @@ impl Agent {
         self.critic_opt.load_state(critic)
     }
 
-    /// An action for features (B, F): a clipped sample when exploring, else the mean.
-    pub fn act(&self, features: &Tensor, rng: &mut ChaCha8Rng, explore: bool) -> Result<Tensor> {
-        let dist = self.actor.dist(&features.detach())?;
-        if explore {
-            clip_action(&dist.sample(rng)?)
-        } else {
-            Ok(dist.mean.detach())
-        }
+    /// The actor (acting goes through `pilot::Pilot`).
+    pub fn actor(&self) -> &Actor {
+        &self.actor
     }
 
     /// V(s) of features (B, F), detached.

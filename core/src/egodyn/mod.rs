@@ -189,6 +189,14 @@ pub struct Normaliser {
 }
 
 impl Normaliser {
+    /// The parameter head's range, θ_nom · exp(∓b): (lowest, highest) per parameter.
+    pub fn theta_range(&self) -> ([f32; THETA_DIM], [f32; THETA_DIM]) {
+        let at = |sign: f32| {
+            std::array::from_fn(|k| self.theta_nom[k] * (sign * self.theta_bound[k]).exp())
+        };
+        (at(-1.0), at(1.0))
+    }
+
     /// θ_nom = geometric mean of the training fleet's base θ*; b = the largest |ln(θ*/θ_nom)|
     /// over the whole fleet (zero-shot pair included) plus the randomisation range ln 1.5 and a
     /// 0.2 margin, so that both zero-shot vehicles lie inside the head's range.

@@ -405,6 +405,23 @@ pub struct Imagined {
     pub final_latent: Tensor,
 }
 
+/// Where an imagined rollout starts: the transformer's cache over a real context, h of its last
+/// token (B, width) and ψ of that token (B, |ψ|), for variants that read ψ.
+#[derive(Clone)]
+pub struct RolloutStart {
+    pub cache: KvCache,
+    pub hidden: Tensor,
+    pub psi: Option<Tensor>,
+}
+
+/// Whether a rollout predicts reward and continuation after each step (the actor-critic needs
+/// them; a rollout that is only watched, as in the demo, skips both heads).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Outcomes {
+    Predict,
+    Skip,
+}
+
 impl WorldModel {
     /// Imagines `horizon` steps from a real warm-up context. The actor `policy(h, z)` picks each
     /// action; `next_psi(ψ_t, a_t, ν_t)` returns ψ_{t+1} (the ego-dynamics update of Eq.
@@ -414,9 +431,16 @@ impl WorldModel {
         start: WarmUp<'_>,
         horizon: usize,
         rng: &mut ChaCha8Rng,
-        mut policy: impl FnMut(&Tensor, &Tensor) -> Result<Tensor>,
-        mut next_psi: impl FnMut(&Tensor, &Tensor, &Tensor) -> Result<Tensor>,
+        policy: impl FnMut(&Tensor, &Tensor) -> Result<Tensor>,
+        next_psi: impl FnMut(&Tensor, &Tensor, &Tensor) -> Result<Tensor>,
     ) -> Result<Imagined> {
+        let start = self.warm_up(start, rng)?;
+        self.rollout(start, horizon, Outcomes::Predict, rng, policy, next_psi)
+    }
+
+    /// The transformer over a real context in one parallel pass (frames are encoded and
+    /// sampled from the posterior first).
+    pub fn warm_up(&self, start: WarmUp<'_>, rng: &mut ChaCha8Rng) -> Result<RolloutStart> {
         let WarmUp {
             context,
             actions,
@@ -438,15 +462,39 @@ impl WorldModel {
             }
             ContextInput::Latents(z) => z.detach(),
         };
-        let (b, k, _latent) = z.dims3()?;
+        let k = z.dim(1)?;
         let mut cache = KvCache::new();
         let tokens = self.embed(&z, actions, psi)?;
         let h_all = self.sequence(&tokens, psi, &mut cache)?;
-        let mut h = h_all.narrow(1, k - 1, 1)?.squeeze(1)?.detach();
-        let mut psi_t = psi
-            .map(|p| p.narrow(1, k - 1, 1).and_then(|x| x.squeeze(1)))
-            .transpose()?;
-        let mut alive = Tensor::ones(b, candle_core::DType::F32, z.device())?;
+        Ok(RolloutStart {
+            cache,
+            hidden: h_all.narrow(1, k - 1, 1)?.squeeze(1)?.detach(),
+            psi: psi
+                .map(|p| p.narrow(1, k - 1, 1).and_then(|x| x.squeeze(1)))
+                .transpose()?,
+        })
+    }
+
+    /// `horizon` imagined steps after `start`, each adding one token to its cache; with
+    /// `Outcomes::Skip`, `rewards` and `continues` stay empty and every sample stays alive.
+    pub fn rollout(
+        &self,
+        start: RolloutStart,
+        horizon: usize,
+        outcomes: Outcomes,
+        rng: &mut ChaCha8Rng,
+        mut policy: impl FnMut(&Tensor, &Tensor) -> Result<Tensor>,
+        mut next_psi: impl FnMut(&Tensor, &Tensor, &Tensor) -> Result<Tensor>,
+    ) -> Result<Imagined> {
+        let RolloutStart {
+            mut cache,
+            hidden: mut h,
+            psi: mut psi_t,
+        } = start;
+        let c = &self.config.tokenizer;
+        let b = h.dim(0)?;
+        let device = h.device().clone();
+        let mut alive = Tensor::ones(b, candle_core::DType::F32, &device)?;
         let mut out = Imagined {
             hidden: Vec::new(),
             latents: Vec::new(),
@@ -455,7 +503,7 @@ impl WorldModel {
             continues: Vec::new(),
             alive: Vec::new(),
             final_hidden: h.clone(),
-            final_latent: Tensor::zeros((b, c.latent()), candle_core::DType::F32, z.device())?,
+            final_latent: Tensor::zeros((b, c.latent()), candle_core::DType::F32, &device)?,
         };
         for _ in 0..horizon {
             let prior = self.prior(&h)?;
@@ -473,14 +521,22 @@ impl WorldModel {
                 .sequence(&token, token_psi.as_ref(), &mut cache)?
                 .squeeze(1)?
                 .detach();
-            let (reward, cont) = self.reward_and_continue(&h)?;
-            out.rewards.push(reward.detach());
-            out.continues.push(cont.detach());
             // ν_{t+1} = ν_t · 1[ĉ_{t+1} ≥ ½]; ψ is refreshed only for live samples.
+            let cont = match outcomes {
+                Outcomes::Predict => {
+                    let (reward, cont) = self.reward_and_continue(&h)?;
+                    out.rewards.push(reward.detach());
+                    out.continues.push(cont.detach());
+                    Some(cont)
+                }
+                Outcomes::Skip => None,
+            };
             if let Some(p) = &psi_t {
                 psi_t = Some(next_psi(p, &action, &alive.unsqueeze(1)?)?.detach());
             }
-            alive = alive.mul(&cont.ge(0.5)?.to_dtype(candle_core::DType::F32)?)?;
+            if let Some(cont) = cont {
+                alive = alive.mul(&cont.ge(0.5)?.to_dtype(candle_core::DType::F32)?)?;
+            }
         }
         out.final_latent = straight_through_sample(&self.prior(&h)?, rng)?
             .reshape((b, c.latent()))?

@@ -1,0 +1,85 @@
+//! `dynadreamer bench demo --weights DIR`: the browser demo's session (`core::demo`) driven
+//! natively on one thread, with the milliseconds of each tick's phases. The same code runs in
+//! the page's worker, so this says where a tick's time goes before a browser is opened.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use dynadreamer_core::demo::{ModelCard, Models, Session, TickTiming};
+use serde::Serialize;
+
+/// The networks of an export folder (`dynadreamer export`): config.json, wm, actor and egodyn
+/// safetensors (actor and egodyn optional, as in the page).
+pub fn load_export(dir: &Path) -> Result<Models> {
+    let read = |name: &str| std::fs::read(dir.join(name));
+    let config = read("config.json").with_context(|| format!("{}/config.json", dir.display()))?;
+    let card: ModelCard = serde_json::from_slice(&config)
+        .with_context(|| format!("{}/config.json", dir.display()))?;
+    let wm = read("wm.safetensors").with_context(|| format!("{}/wm.safetensors", dir.display()))?;
+    let actor = read("actor.safetensors").ok();
+    let ego = read("egodyn.safetensors").ok();
+    Ok(Models::from_bytes(
+        card,
+        &wm,
+        actor.as_deref(),
+        ego.as_deref(),
+    )?)
+}
+
+#[derive(Debug, Serialize)]
+pub struct DemoBench {
+    pub ticks: usize,
+    pub horizon: usize,
+    pub ticks_per_sec: f64,
+    /// Mean milliseconds per tick by phase.
+    pub mean: TickTiming,
+    pub episodes: usize,
+}
+
+/// `ticks` ticks of `vehicle` on `scenario` (a new episode whenever one ends).
+pub fn bench_demo(
+    weights: &Path,
+    scenario: &str,
+    vehicle: &str,
+    horizon: usize,
+    ticks: usize,
+    seed: u64,
+) -> Result<DemoBench> {
+    let start = Instant::now();
+    let clock = move || start.elapsed().as_secs_f64() * 1e3;
+    let mut models = Some(load_export(weights)?);
+    let mut sum = TickTiming::default();
+    let mut episodes = 0;
+    let mut done = 0;
+    let t0 = clock();
+    while done < ticks {
+        let mut session = Session::new(
+            models.take().expect("models return after each episode"),
+            scenario,
+            vehicle,
+            seed + episodes as u64,
+            horizon,
+        )?;
+        session.set_clock(clock);
+        episodes += 1;
+        while done < ticks {
+            let t = session.tick()?;
+            done += 1;
+            sum.accumulate(t.timing);
+            if t.end.is_some() {
+                break;
+            }
+        }
+        models = Some(session.into_models());
+    }
+    let seconds = (clock() - t0) / 1e3;
+    let n = ticks as f64;
+    Ok(DemoBench {
+        ticks,
+        horizon,
+        ticks_per_sec: n / seconds,
+        mean: sum.scaled(1.0 / n),
+        episodes,
+    })
+}
