@@ -1,0 +1,89 @@
+// The demo page in headless Chromium: serves www/ on 127.0.0.1, opens the page, selects the
+// Microlino, plays 100 ticks, and checks that nothing logged an error, the BEV canvas is not
+// blank, the imagined strip has 16 decoded frames, and the θ̂ table shows numbers. Prints the
+// measured tick rate and θ̂'s error at 5 s, and saves a screenshot.
+// Usage: node demo.test.mjs [--screenshot FILE] [--ticks N] [--decoders N]
+import assert from 'node:assert/strict';
+import { mkdirSync } from 'node:fs';
+import { dirname, resolve } from 'node:path';
+import { chromium } from 'playwright-core';
+import { serve } from '../../scripts/serve.mjs';
+
+const arg = (name, fallback) => {
+  const i = process.argv.indexOf(`--${name}`);
+  return i > 0 ? process.argv[i + 1] : fallback;
+};
+const screenshot = resolve(arg('screenshot', 'target/browser/demo.png'));
+const ticks = Number(arg('ticks', 100));
+const decoders = arg('decoders', null);
+const executablePath = process.env.CHROMIUM ?? '/usr/bin/chromium';
+
+const server = await serve(0);
+const url = `http://127.0.0.1:${server.address().port}/?speed=max${decoders === null ? '' : `&decoders=${decoders}`}`;
+const browser = await chromium.launch({ executablePath, args: ['--no-sandbox'] });
+const problems = [];
+try {
+  const page = await browser.newPage({ viewport: { width: 1400, height: 1000 } });
+  page.on('console', (m) => { if (m.type() === 'error' || m.type() === 'warning') problems.push(`console ${m.type()}: ${m.text()}`); });
+  page.on('pageerror', (e) => problems.push(`page error: ${e.message}`));
+  page.on('response', (r) => { if (r.status() >= 400) problems.push(`HTTP ${r.status()}: ${r.url()}`); });
+  page.on('requestfailed', (r) => problems.push(`request failed: ${r.url()}`));
+  page.on('request', (r) => { if (!r.url().startsWith(url.slice(0, url.indexOf('/?')))) problems.push(`request outside the origin: ${r.url()}`); });
+
+  const t0 = Date.now();
+  await page.goto(url);
+  await page.waitForFunction(() => window.__ready === true, null, { timeout: 180_000 });
+  const loadSeconds = (Date.now() - t0) / 1000;
+  await page.selectOption('#vehicle', 'Microlino');
+  await page.waitForFunction(() => document.querySelector('#status').textContent.startsWith('Microlino'), null, { timeout: 60_000 });
+  const start = await page.evaluate(() => window.__stats.ticks);
+  await page.click('#play');
+  // The rate counts from the 10th tick, once workers and caches are warm.
+  await page.waitForFunction((n) => window.__stats.ticks >= n, start + 10, { timeout: 120_000, polling: 10 });
+  const warm = await page.evaluate(() => [window.__stats.ticks, performance.now()]);
+  await page.waitForFunction((n) => window.__stats.ticks >= n, start + ticks, { timeout: 300_000, polling: 10 });
+  const done = await page.evaluate(() => [window.__stats.ticks, performance.now()]);
+  await page.click('#play');
+  const rate = (done[0] - warm[0]) / ((done[1] - warm[1]) / 1000);
+
+  const stats = await page.evaluate(() => window.__stats);
+  const blank = await page.evaluate(() => {
+    const spread = (canvas) => {
+      const d = canvas.getContext('2d').getImageData(0, 0, canvas.width, canvas.height).data;
+      let lo = 255, hi = 0;
+      for (let i = 0; i < d.length; i += 4) { const v = d[i] + d[i + 1] + d[i + 2]; lo = Math.min(lo, v); hi = Math.max(hi, v); }
+      return hi - lo;
+    };
+    return {
+      bev: spread(document.querySelector('#bev')),
+      imagined: [...document.querySelectorAll('#imagined canvas')].map(spread),
+    };
+  });
+  const theta = await page.$$eval('#theta-table tbody tr', (rows) => rows.map((r) => [...r.cells].map((c) => c.textContent)));
+  mkdirSync(dirname(screenshot), { recursive: true });
+  await page.screenshot({ path: screenshot, fullPage: true });
+
+  assert.deepEqual(problems, [], 'no console errors, failed or outside requests');
+  assert.ok(stats.ticks >= start + ticks, `${stats.ticks} ticks`);
+  assert.equal(stats.vehicle, 'Microlino');
+  assert.ok(blank.bev > 30, `the BEV canvas is not blank (spread ${blank.bev})`);
+  assert.equal(blank.imagined.length, 16, 'the imagined strip has 16 frames');
+  assert.equal(stats.imagined_frames, 16);
+  assert.ok(blank.imagined.every((s) => s > 30), `imagined frames are decoded images (spreads ${blank.imagined})`);
+  assert.equal(theta.length, 7, 'seven chassis parameters');
+  for (const [name, hat, truth] of theta) {
+    assert.ok(Number.isFinite(Number(hat)) && Number(hat) > 0, `θ̂ of ${name} is a number: ${hat}`);
+    assert.ok(Number.isFinite(Number(truth)) && Number(truth) > 0, `θ* of ${name} is a number: ${truth}`);
+  }
+  console.log(JSON.stringify({
+    ticks_per_sec: Number(rate.toFixed(2)), page_ticks_per_sec: Number(stats.ticks_per_sec.toFixed(2)),
+    decoders: stats.decoders, load_seconds: loadSeconds, timing_ms: stats.timing,
+    theta_rel_err_5s: stats.theta_rel_err_5s, theta_mean_abs_rel_err_5s: stats.theta_mean_abs_rel_err_5s,
+    screenshot,
+  }, null, 1));
+  console.log(`browser test: ok, ${rate.toFixed(1)} ticks/s in headless Chromium with the 16-frame imagined strip`);
+  console.log('test result: ok. 1 passed; 0 failed (headless Chromium)');
+} finally {
+  await browser.close();
+  server.close();
+}
