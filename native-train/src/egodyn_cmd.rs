@@ -254,6 +254,10 @@ pub struct IdMetrics {
     pub log_mse: f64,
     /// Standard deviation of the per-episode relative error across episodes.
     pub consistency: f64,
+    /// Per parameter, [mean, std] over episodes of θ* and of the episode's mean θ̂ (the paper's
+    /// Table tab:param_detail).
+    pub truth: std::collections::BTreeMap<String, [f64; 2]>,
+    pub predicted: std::collections::BTreeMap<String, [f64; 2]>,
 }
 
 /// Prediction metrics at horizons 1, 3, 5: normalised MAE (mean over components of
@@ -313,12 +317,18 @@ pub fn id_metrics(model: &EgoDynamics, data: &Dataset) -> Result<IdMetrics> {
     let mut log_mse = Vec::new();
     let mut windows = 0;
     let mut counted = 0;
+    let mut truths: [Vec<f64>; THETA_DIM] = Default::default();
+    let mut predictions: [Vec<f64>; THETA_DIM] = Default::default();
     for (ep, est) in data.episodes.iter().zip(&thetas) {
         if est.is_empty() {
             continue;
         }
         counted += 1;
         windows += est.len();
+        for k in 0..THETA_DIM {
+            truths[k].push(ep.theta[k] as f64);
+            predictions[k].push(est.iter().map(|t| t[k] as f64).sum::<f64>() / est.len() as f64);
+        }
         let mut ep_param = [0.0f64; THETA_DIM];
         let mut ep_log = 0.0;
         for t in est {
@@ -348,7 +358,19 @@ pub fn id_metrics(model: &EgoDynamics, data: &Dataset) -> Result<IdMetrics> {
         rel_err: rel,
         log_mse: metrics::mean(&log_mse),
         consistency: metrics::std_dev(&per_episode),
+        truth: mean_std_by_name(&truths),
+        predicted: mean_std_by_name(&predictions),
     })
+}
+
+fn mean_std_by_name(
+    values: &[Vec<f64>; THETA_DIM],
+) -> std::collections::BTreeMap<String, [f64; 2]> {
+    Theta::NAMES
+        .iter()
+        .zip(values)
+        .map(|(name, v)| (name.to_string(), [metrics::mean(v), metrics::std_dev(v)]))
+        .collect()
 }
 
 pub fn horizon_mae(model: &EgoDynamics, data: &Dataset) -> Result<HorizonMae> {

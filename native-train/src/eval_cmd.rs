@@ -20,47 +20,97 @@ use dynadreamer_core::sim::task::EndEvent;
 use dynadreamer_core::wm::model::WorldModel;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::train_cmd::TrainConfig;
 use dynadreamer_core::agent::pilot::{Driver, Pilot};
 
-#[derive(Clone, Debug, Default, Serialize)]
+/// Unmeasurable figures are NaN in memory and null in eval.json (JSON has no NaN).
+fn nullable<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct StateMae {
+    #[serde(deserialize_with = "nullable")]
     pub h1: f64,
+    #[serde(deserialize_with = "nullable")]
     pub h3: f64,
+    #[serde(deserialize_with = "nullable")]
     pub h5: f64,
 }
 
-/// One condition's metrics (the fields of the issue's `eval.json`).
-#[derive(Clone, Debug, Default, Serialize)]
+/// One condition's metrics (the fields of the issue's `eval.json`, then the breakdowns of the
+/// paper's Table tab:param_detail and Fig. fig:lowdim_comp).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct ConditionMetrics {
     pub episodes: usize,
+    #[serde(deserialize_with = "nullable")]
     pub success: f64,
+    #[serde(deserialize_with = "nullable")]
     pub collision: f64,
+    #[serde(deserialize_with = "nullable")]
     pub out_of_lane: f64,
+    #[serde(deserialize_with = "nullable")]
     pub timeout: f64,
+    #[serde(deserialize_with = "nullable")]
     pub reward: f64,
+    #[serde(deserialize_with = "nullable")]
     pub heading_error: f64,
+    #[serde(deserialize_with = "nullable")]
     pub lateral_deviation: f64,
+    #[serde(deserialize_with = "nullable")]
     pub jerk: f64,
+    #[serde(deserialize_with = "nullable")]
     pub speed: f64,
+    #[serde(deserialize_with = "nullable")]
     pub psnr: f64,
+    #[serde(deserialize_with = "nullable")]
     pub bev_mae: f64,
+    #[serde(deserialize_with = "nullable")]
     pub kl: f64,
     pub state_mae: StateMae,
+    #[serde(deserialize_with = "nullable")]
     pub param_rel_err: f64,
+    #[serde(deserialize_with = "nullable")]
     pub param_log_mse: f64,
+    #[serde(deserialize_with = "nullable")]
     pub param_consistency: f64,
+    /// Per parameter: relative error, and [mean, std] over episodes of θ* and of θ̂.
+    #[serde(default)]
+    pub param_rel_err_per_param: BTreeMap<String, f64>,
+    #[serde(default)]
+    pub param_truth: BTreeMap<String, [f64; 2]>,
+    #[serde(default)]
+    pub param_predicted: BTreeMap<String, [f64; 2]>,
+    /// Ego-state MAE at H5 per component, in SI units.
+    #[serde(default)]
+    pub state_mae_h5_per_component: BTreeMap<String, f64>,
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EvalReport {
     pub variant: String,
     pub scenario: String,
     pub env_steps: usize,
     pub seed: u64,
     pub conditions: BTreeMap<String, ConditionMetrics>,
+}
+
+/// One evaluation episode step by step (the first episode of each condition), for the report's
+/// θ̂ traces and tracking figures (`eval_traces.json`).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct EpisodeTrace {
+    pub vehicle: String,
+    pub end: String,
+    /// θ̂_t (empty where no ego-dynamics module identifies) and θ*.
+    pub theta_hat: Vec<[f32; 7]>,
+    pub theta_true: [f32; 7],
+    /// Signed lateral deviation (m) and heading error (rad) after each step.
+    pub lateral_deviation: Vec<f64>,
+    pub heading_error: Vec<f64>,
+    /// a_t = [acc, steer].
+    pub actions: Vec<[f32; 2]>,
 }
 
 /// A trained run's modules, from `run/checkpoint`.
@@ -122,7 +172,7 @@ fn evaluate_condition(
     condition: &str,
     episodes: usize,
     seed: u64,
-) -> Result<ConditionMetrics> {
+) -> Result<(ConditionMetrics, EpisodeTrace)> {
     let c = &run.config;
     let scenario = Scenario::parse(&c.run.scenario).map_err(anyhow::Error::msg)?;
     let image = c.wm.tokenizer.image;
@@ -158,11 +208,16 @@ fn evaluate_condition(
         ..Default::default()
     };
     let (mut heading, mut lateral, mut jerk, mut speed) = (vec![], vec![], vec![], vec![]);
+    let mut trace = EpisodeTrace::default();
     for episode in 0..episodes {
         let (mut obs, info) = env.reset(seed + episode as u64, &options)?;
         let mut driver = Driver::new(c.wm.width, &Device::Cpu)?;
         let mut state = info.ego.to_array().map(|x| x as f32);
         let mut total = 0.0;
+        if episode == 0 {
+            trace.vehicle = info.vehicle.clone();
+            trace.theta_true = dynadreamer_core::egodyn::theta_f32(&info.theta);
+        }
         loop {
             let action = pilot.act(
                 &mut driver,
@@ -173,6 +228,15 @@ fn evaluate_condition(
                 &mut actor_rng,
             )?;
             let step = env.step([action[0] as f64, action[1] as f64])?;
+            if episode == 0 {
+                trace.theta_hat.extend(driver.theta_hat);
+                trace.lateral_deviation.push(step.info.lateral_deviation);
+                trace.heading_error.push(step.info.heading_error);
+                trace.actions.push(action);
+                if let Some(end) = step.info.end {
+                    trace.end = format!("{end:?}").to_lowercase();
+                }
+            }
             data.record_step(state, action, step.reward as f32, &obs.bev);
             total += step.reward;
             heading.push(step.info.heading_error.abs());
@@ -227,14 +291,22 @@ fn evaluate_condition(
         m.param_rel_err = id.rel_err;
         m.param_log_mse = id.log_mse;
         m.param_consistency = id.consistency;
+        m.param_rel_err_per_param = id.rel_err_per_param;
+        m.param_truth = id.truth;
+        m.param_predicted = id.predicted;
         let mae = crate::egodyn_cmd::horizon_mae(ego, &data)?;
         m.state_mae = StateMae {
             h1: mae.h1,
             h3: mae.h3,
             h5: mae.h5,
         };
+        m.state_mae_h5_per_component = mae
+            .per_component
+            .iter()
+            .map(|(name, h)| (name.clone(), h[2]))
+            .collect();
     }
-    Ok(m)
+    Ok((m, trace))
 }
 
 /// `eval --run DIR`: every condition of `conditions`, `episodes` each; writes `DIR/eval.json`.
@@ -252,13 +324,23 @@ pub fn eval_run(
         seed,
         conditions: BTreeMap::new(),
     };
+    let mut traces = BTreeMap::new();
     for condition in conditions {
-        let m = evaluate_condition(&run, condition, episodes, seed)?;
+        let (m, trace) = evaluate_condition(&run, condition, episodes, seed)?;
         report.conditions.insert(condition.clone(), m);
+        traces.insert(condition.clone(), trace);
     }
     std::fs::write(
         run_dir.join("eval.json"),
         serde_json::to_string_pretty(&report)?,
+    )?;
+    std::fs::write(
+        run_dir.join("eval_traces.json"),
+        serde_json::to_string(&traces)?,
+    )?;
+    std::fs::write(
+        run_dir.join("eval.md"),
+        crate::tables_cmd::tables(&[(run_dir.display().to_string(), report.clone())]),
     )?;
     Ok(report)
 }

@@ -8,6 +8,7 @@ pub mod export_cmd;
 pub mod fleet_cmd;
 pub mod report_cmd;
 pub mod speed_cmd;
+pub mod tables_cmd;
 pub mod train_cmd;
 pub mod wm_cmd;
 pub mod world_cmd;

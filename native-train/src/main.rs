@@ -113,6 +113,15 @@ enum Command {
         #[arg(long)]
         run: std::path::PathBuf,
     },
+    /// Markdown tables shaped like the paper's from evaluated runs' eval.json.
+    Tables {
+        /// Run folders, each with an eval.json.
+        #[arg(long, num_args = 1.., required = true)]
+        runs: Vec<std::path::PathBuf>,
+        /// Write to this file instead of stdout.
+        #[arg(long)]
+        out: Option<std::path::PathBuf>,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -481,6 +490,14 @@ fn main() -> Result<()> {
         Command::Report { run } => {
             for path in dynadreamer_train::report_cmd::report(&run)? {
                 println!("{path}");
+            }
+        }
+        Command::Tables { runs, out } => {
+            let runs = dynadreamer_train::tables_cmd::load(&runs)?;
+            let text = dynadreamer_train::tables_cmd::tables(&runs);
+            match out {
+                Some(path) => std::fs::write(&path, text)?,
+                None => print!("{text}"),
             }
         }
         Command::Export { run, out, half } => {

@@ -1,11 +1,18 @@
 //! `dynadreamer report --run DIR`: SVG figures of a run into `DIR/report/` — episode return and
 //! success rate (moving average over 20 episodes) against env steps, the world-model and agent
-//! losses against updates, and, when `eval.json` exists, the failure modes per condition.
+//! losses against updates, and, when `eval.json` exists, the failure modes per condition and,
+//! from `eval_traces.json`, θ̂/θ* traces with a ±20 % band and the tracking errors of each
+//! condition's first episode.
 
 use std::path::Path;
 
+use std::collections::BTreeMap;
+
 use anyhow::{Context, Result};
+use dynadreamer_core::sim::fleet::Theta;
 use plotters::prelude::*;
+
+use crate::eval_cmd::EpisodeTrace;
 
 /// One curve: (x, y) points and its legend name.
 struct Series {
@@ -178,6 +185,81 @@ pub fn report(run: &Path) -> Result<Vec<String>> {
         failure_modes(&path, &eval)?;
         written.push(path.display().to_string());
     }
+    if let Ok(text) = std::fs::read_to_string(run.join("eval_traces.json")) {
+        let traces: BTreeMap<String, EpisodeTrace> = serde_json::from_str(&text)
+            .with_context(|| format!("{}/eval_traces.json", run.display()))?;
+        for (condition, trace) in &traces {
+            written.extend(episode_figures(&out, condition, trace)?);
+        }
+    }
+    Ok(written)
+}
+
+/// θ̂/θ* over the condition's first evaluation episode with the ±20 % band, and its lateral
+/// deviation and heading error (the paper's Figs. fig:case_traj and its θ̂ case study).
+fn episode_figures(out: &Path, condition: &str, trace: &EpisodeTrace) -> Result<Vec<String>> {
+    let seconds = |i: usize| (i + 1) as f64 * dynadreamer_core::sim::chassis::STEP_DT;
+    let mut written = Vec::new();
+    if !trace.theta_hat.is_empty() {
+        let mut series: Vec<Series> = Theta::NAMES
+            .iter()
+            .enumerate()
+            .map(|(k, name)| Series {
+                name: format!("{name} θ̂/θ*"),
+                points: trace
+                    .theta_hat
+                    .iter()
+                    .enumerate()
+                    .map(|(i, t)| (seconds(i), (t[k] / trace.theta_true[k]) as f64))
+                    .collect(),
+            })
+            .collect();
+        let end = seconds(trace.theta_hat.len().saturating_sub(1));
+        for (name, level) in [("−20 %", 0.8), ("+20 %", 1.2)] {
+            series.push(Series {
+                name: name.into(),
+                points: vec![(seconds(0), level), (end, level)],
+            });
+        }
+        let path = out.join(format!("theta_{condition}.svg"));
+        line_chart(
+            &path,
+            &format!(
+                "{condition}: θ̂ / θ* over one episode ({}, {})",
+                trace.vehicle, trace.end
+            ),
+            "time (s)",
+            &series,
+        )?;
+        written.push(path.display().to_string());
+    }
+    let along = |values: &[f64], scale: f64| -> Vec<(f64, f64)> {
+        values
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (seconds(i), v * scale))
+            .collect()
+    };
+    let path = out.join(format!("tracking_{condition}.svg"));
+    line_chart(
+        &path,
+        &format!(
+            "{condition}: tracking over one episode ({}, {})",
+            trace.vehicle, trace.end
+        ),
+        "time (s)",
+        &[
+            Series {
+                name: "lateral deviation (m)".into(),
+                points: along(&trace.lateral_deviation, 1.0),
+            },
+            Series {
+                name: "heading error (deg / 10)".into(),
+                points: along(&trace.heading_error, 1f64.to_degrees() / 10.0),
+            },
+        ],
+    )?;
+    written.push(path.display().to_string());
     Ok(written)
 }
 
