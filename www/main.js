@@ -341,8 +341,9 @@ function makePlots() {
   const axes = [{ stroke: '#8e9aa6', grid: { stroke: '#243040' } }, { stroke: '#8e9aa6', grid: { stroke: '#243040' } }];
   thetaPlot?.destroy();
   egoPlot?.destroy();
+  // θ̂/θ* on a log axis: a factor of two off reads the same above and below the truth.
   thetaPlot = new uPlot({
-    width, height: 200, axes, scales: { x: { time: false } },
+    width, height: 200, axes, scales: { x: { time: false }, y: { distr: 3, log: 2 } },
     series: [{ label: 't (s)' },
       ...THETA.map(([name], i) => ({ label: name, stroke: palette[i], width: 1.5 })),
       { label: '−20 %', stroke: '#8e9aa6', dash: [4, 4], width: 1 },

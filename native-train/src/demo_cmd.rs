@@ -35,6 +35,10 @@ pub struct DemoBench {
     /// Mean milliseconds per tick by phase.
     pub mean: TickTiming,
     pub episodes: usize,
+    /// |θ̂ − θ*| / θ* per parameter 5 s (50 steps) into an episode, averaged over the episodes
+    /// that lasted that long (how many: `episodes_at_5s`).
+    pub theta_rel_err_5s: [f64; 7],
+    pub episodes_at_5s: usize,
 }
 
 /// `ticks` ticks of `vehicle` on `scenario` (a new episode whenever one ends).
@@ -52,6 +56,7 @@ pub fn bench_demo(
     let mut sum = TickTiming::default();
     let mut episodes = 0;
     let mut done = 0;
+    let (mut err_5s, mut at_5s) = ([0.0f64; 7], 0usize);
     let t0 = clock();
     while done < ticks {
         let mut session = Session::new(
@@ -67,6 +72,12 @@ pub fn bench_demo(
             let t = session.tick()?;
             done += 1;
             sum.accumulate(t.timing);
+            if let (50, Some(hat)) = (t.step, t.theta_hat) {
+                for (k, e) in err_5s.iter_mut().enumerate() {
+                    *e += ((hat[k] - t.theta_true[k]) / t.theta_true[k]).abs() as f64;
+                }
+                at_5s += 1;
+            }
             if t.end.is_some() {
                 break;
             }
@@ -81,5 +92,7 @@ pub fn bench_demo(
         ticks_per_sec: n / seconds,
         mean: sum.scaled(1.0 / n),
         episodes,
+        theta_rel_err_5s: err_5s.map(|e| e / at_5s as f64),
+        episodes_at_5s: at_5s,
     })
 }

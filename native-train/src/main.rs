@@ -531,6 +531,17 @@ fn main() -> Result<()> {
                     "  ms per tick: identify {:.2}, encode {:.2}, act {:.2}, imagine {:.2}, decode {:.2}, env {:.2} (total {:.2})",
                     m.identify, m.encode, m.act, m.imagine, m.decode, m.env, m.total()
                 );
+                let names = dynadreamer_core::sim::fleet::Theta::NAMES;
+                let errors: Vec<String> = names
+                    .iter()
+                    .zip(r.theta_rel_err_5s)
+                    .map(|(n, e)| format!("{n} {:.0}%", 100.0 * e))
+                    .collect();
+                println!(
+                    "  |θ̂ − θ*|/θ* at 5 s over {} episodes that lasted 5 s: {}",
+                    r.episodes_at_5s,
+                    errors.join(", ")
+                );
             }
         }
         Command::Bench {

@@ -1,7 +1,8 @@
 // The demo page in headless Chromium: serves www/ on 127.0.0.1, opens the page, selects the
 // Microlino, plays 100 ticks, and checks that nothing logged an error, the BEV canvas is not
-// blank, the imagined strip has 16 decoded frames, and the θ̂ table shows numbers. Prints the
-// measured tick rate and θ̂'s error at 5 s, and saves a screenshot.
+// blank, the imagined strip has 16 decoded frames, the θ̂ table shows numbers, and a reload takes
+// the weights from the cache. Prints the measured tick rate and θ̂'s error at 5 s, and saves a
+// screenshot.
 // Usage: node demo.test.mjs [--screenshot FILE] [--ticks N] [--decoders N]
 import assert from 'node:assert/strict';
 import { mkdirSync } from 'node:fs';
@@ -62,6 +63,13 @@ try {
   const theta = await page.$$eval('#theta-table tbody tr', (rows) => rows.map((r) => [...r.cells].map((c) => c.textContent)));
   mkdirSync(dirname(screenshot), { recursive: true });
   await page.screenshot({ path: screenshot, fullPage: true });
+
+  // Weights are fetched once: a reload takes them from Cache Storage, not the network.
+  const weightRequests = [];
+  page.on('request', (r) => { if (r.url().endsWith('.safetensors')) weightRequests.push(r.url()); });
+  await page.reload();
+  await page.waitForFunction(() => window.__ready === true, null, { timeout: 180_000 });
+  assert.deepEqual(weightRequests, [], 'a reload fetches no weights');
 
   assert.deepEqual(problems, [], 'no console errors, failed or outside requests');
   assert.ok(stats.ticks >= start + ticks, `${stats.ticks} ticks`);
