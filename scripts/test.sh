@@ -28,6 +28,13 @@ if [ "$(wasm-bindgen --version 2>/dev/null | awk '{print $2}')" != "$WASM_BINDGE
 fi
 command -v wasm-pack >/dev/null || cargo install wasm-pack --locked
 
+step "chromium and the browser test's npm packages"
+if ! command -v chromium >/dev/null; then
+    SUDO=$([ "$(id -u)" = 0 ] || echo sudo)
+    $SUDO apt-get update -qq && $SUDO apt-get install -y -qq chromium
+fi
+(cd tests/browser && npm ci --no-audit --no-fund --loglevel=error)
+
 step "cargo fmt --check"
 cargo fmt --all --check
 
@@ -42,6 +49,10 @@ cargo build --release -p dynadreamer-core --target wasm32-unknown-unknown
 
 step "wasm-pack test --node web"
 tests wasm-pack test --node web
+
+step "the demo page in headless Chromium"
+scripts/build-web.sh
+tests node tests/browser/demo.test.mjs --screenshot target/browser/demo.png
 
 read -r passed failed < <(awk '/^test result:/ { p += $4; f += $6 } END { print p + 0, f + 0 }' "$LOG")
 step "all checks passed"

@@ -136,3 +136,62 @@ fn demo_runs_an_episode_and_rejects_bad_input() {
     }
     assert!(Demo::new(&config, &wm[..wm.len() / 3], Some(agent), Some(ego)).is_err());
 }
+
+/// The committed demo weights (www/weights, `dynadreamer export --half`) loaded from bytes as
+/// the page loads them: a 50-step Microlino episode with the 16-frame imagined strip, frames of
+/// the right size, imagined frames that are not blank, θ̂ inside the head's range throughout;
+/// the decoder of other workers gives the same frames; truncated weights are an error.
+#[wasm_bindgen_test]
+fn committed_weights_drive_a_zero_shot_episode() {
+    use dynadreamer_web::{Demo, FrameDecoder};
+    let config = include_str!("../../www/weights/config.json");
+    let wm = include_bytes!("../../www/weights/wm.safetensors");
+    let actor = include_bytes!("../../www/weights/actor.safetensors").to_vec();
+    let ego = include_bytes!("../../www/weights/egodyn.safetensors").to_vec();
+    let mut demo = Demo::new(config, wm, Some(actor.clone()), Some(ego.clone())).unwrap();
+    let range = demo.theta_range();
+    assert_eq!(range.len(), 14);
+    let side = demo.frame_size();
+    let decoder = FrameDecoder::new(config, wm).unwrap();
+    let mut steps = 0;
+    let mut seed = 0;
+    demo.reset("urban", "Microlino", seed, 16).unwrap();
+    while steps < 50 {
+        let t = demo.step().unwrap();
+        steps += 1;
+        assert_eq!(t.bev().len(), side * side * 4);
+        assert_eq!(t.imagined_count(), 16);
+        let frames = t.imagined();
+        assert_eq!(frames.len(), 16 * side * side * 4);
+        let first = &frames[..side * side * 4];
+        let (lo, hi) = first
+            .chunks(4)
+            .fold((255u8, 0u8), |(lo, hi), p| (lo.min(p[1]), hi.max(p[1])));
+        assert!(hi - lo > 30, "imagined frame is not blank ({lo}..{hi})");
+        let theta = t.theta_hat();
+        assert_eq!(theta.len(), 7);
+        for k in 0..7 {
+            assert!(
+                theta[k] >= range[k] * 0.999 && theta[k] <= range[7 + k] * 1.001,
+                "θ̂[{k}] = {} outside [{}, {}]",
+                theta[k],
+                range[k],
+                range[7 + k]
+            );
+        }
+        if steps == 1 {
+            // Latents decoded elsewhere: the same pixels (a second session, same seed).
+            let mut other = Demo::new(config, wm, Some(actor.clone()), Some(ego.clone())).unwrap();
+            other.set_decode_inline(false);
+            other.reset("urban", "Microlino", seed, 16).unwrap();
+            let o = other.step().unwrap();
+            assert_eq!(decoder.decode(&o.imagined_latents()).unwrap(), frames);
+        }
+        if t.end().is_some() {
+            seed += 1;
+            demo.reset("urban", "Microlino", seed, 16).unwrap();
+        }
+    }
+    assert!(Demo::new(config, &wm[..wm.len() - 1000], Some(actor), Some(ego)).is_err());
+    assert!(FrameDecoder::new(config, &wm[..100]).is_err());
+}
