@@ -29,9 +29,12 @@ fi
 command -v wasm-pack >/dev/null || cargo install wasm-pack --locked
 
 step "chromium and the browser test's npm packages"
-if ! command -v chromium >/dev/null; then
+missing=()
+command -v chromium >/dev/null || missing+=(chromium)
+command -v npm >/dev/null || missing+=(nodejs npm)
+if [ ${#missing[@]} -gt 0 ]; then
     SUDO=$([ "$(id -u)" = 0 ] || echo sudo)
-    $SUDO apt-get update -qq && $SUDO apt-get install -y -qq chromium
+    $SUDO apt-get update -qq && $SUDO apt-get install -y -qq "${missing[@]}"
 fi
 (cd tests/browser && npm ci --no-audit --no-fund --loglevel=error)
 
