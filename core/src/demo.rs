@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::agent::actor::Actor;
-use crate::agent::pilot::{Driver, Pilot};
+use crate::agent::pilot::{uses_psi, Driver, Pilot};
 use crate::agent::AgentConfig;
 use crate::egodyn::{EgoDynConfig, EgoDynamics};
 use crate::nn::Params;
@@ -25,7 +25,7 @@ use crate::sim::env::{
 };
 use crate::sim::expert::Expert;
 use crate::sim::task::{EndEvent, RewardTerms};
-use crate::wm::model::{WmConfig, WmVariant, WorldModel};
+use crate::wm::model::{WmConfig, WorldModel};
 use crate::wm::tokenizer::Tokenizer;
 
 fn fail<T>(message: String) -> Result<T> {
@@ -136,7 +136,7 @@ impl Models {
             )?),
             None => None,
         };
-        let needs_psi = card.wm.variant != WmVariant::Storm;
+        let needs_psi = uses_psi(card.wm.variant);
         let ego = match (ego, &card.egodyn, needs_psi) {
             (Some(bytes), Some(config), _) => Some(EgoDynamics::from_safetensors(
                 config.clone(),
@@ -300,10 +300,6 @@ impl Session {
         self.clock = Some(Box::new(clock));
     }
 
-    fn now(&self) -> f64 {
-        self.clock.as_ref().map_or(0.0, |c| c())
-    }
-
     pub fn models(&self) -> &Models {
         &self.models
     }
@@ -320,12 +316,12 @@ impl Session {
             return fail("the episode has ended: start a new one".into());
         }
         let mut timing = TickTiming::default();
-        let mut mark = self.now();
-        let clock = &self.clock;
+        let now = || self.clock.as_ref().map_or(0.0, |c| c());
+        let mut mark = now();
         let mut lap = |phase: &mut f64| {
-            let now = clock.as_ref().map_or(0.0, |c| c());
-            *phase = now - mark;
-            mark = now;
+            let t = now();
+            *phase = t - mark;
+            mark = t;
         };
         let m = &self.models;
         // Without actor weights the expert drives; the pilot still feeds the world model.
@@ -362,9 +358,11 @@ impl Session {
         };
         pilot.advance(&mut self.driver, seen, action)?;
         lap(&mut timing.act);
-        let latents = match pilot.imagine(&self.driver, self.horizon, &mut self.rng)? {
-            Some(out) if self.horizon > 0 => out.latents,
-            _ => Vec::new(),
+        let latents = match self.horizon {
+            0 => Vec::new(),
+            h => pilot
+                .imagine(&self.driver, h, &mut self.rng)?
+                .map_or_else(Vec::new, |out| out.latents),
         };
         lap(&mut timing.imagine);
         let (imagined, imagined_latents) = match (latents.is_empty(), self.decode_inline) {

@@ -409,7 +409,7 @@ impl<'a> SequenceSampler<'a> {
             .permute((0, 1, 4, 2, 3))?
             .contiguous()?;
         let psi = match self.egodyn {
-            Some(e) if config.variant != dynadreamer_core::wm::model::WmVariant::Storm => {
+            Some(e) if dynadreamer_core::agent::pilot::uses_psi(config.variant) => {
                 let k = e.config.window;
                 let (mut ws, mut wa) = (Vec::new(), Vec::new());
                 for &start in starts {

@@ -128,7 +128,7 @@ impl Demo {
             (None, Some(models)) => models,
             (None, None) => return Err(js("the demo lost its models in a failed reset")),
         };
-        let session = dynadreamer_core::demo::Session::new(
+        let mut session = dynadreamer_core::demo::Session::new(
             models,
             scenario,
             vehicle,
@@ -136,7 +136,6 @@ impl Demo {
             horizon as usize,
         )
         .map_err(js)?;
-        let mut session = session;
         session.set_clock(now);
         session.decode_inline = self.decode_inline;
         self.session = Some(session);
