@@ -1,7 +1,7 @@
 //! World model building blocks: KV-cache stepping equals the parallel forward, AdaLN at
 //! initialisation, RoPE's relative positions, the distributions and free bits.
 
-use candle_core::{Device, Tensor, D};
+use candle_core::{DType, Device, Tensor, D};
 use dynadreamer_core::nn::{layer_norm, Params};
 use dynadreamer_core::wm::dist::{
     categorical_kl, kl_losses, straight_through_sample, symexp, symlog, unimix_probs, TwoHot,
@@ -276,13 +276,14 @@ fn unimix_probabilities_sum_to_one_and_keep_every_class_alive() {
 fn kl_terms_honour_free_bits() {
     let q = unimix_probs(&randn(&[8, 32, 32], 21), 0.01).unwrap();
     // Identical distributions: KL 0, both losses clipped to exactly 1 with no gradient path.
-    let (l_dyn, l_rep, raw) = kl_losses(&q, &q, 1.0).unwrap();
+    let all = Tensor::ones(8, DType::F32, &Device::Cpu).unwrap();
+    let (l_dyn, l_rep, raw) = kl_losses(&q, &q, 1.0, &all).unwrap();
     assert!(raw.to_scalar::<f32>().unwrap().abs() < 1e-5);
     assert_eq!(l_dyn.to_scalar::<f32>().unwrap(), 1.0);
     assert_eq!(l_rep.to_scalar::<f32>().unwrap(), 1.0);
     // Far apart: the losses are the KL itself.
     let p = unimix_probs(&randn(&[8, 32, 32], 22).affine(20.0, 0.0).unwrap(), 0.01).unwrap();
-    let (l_dyn, _, raw) = kl_losses(&q, &p, 1.0).unwrap();
+    let (l_dyn, _, raw) = kl_losses(&q, &p, 1.0, &all).unwrap();
     let kl = categorical_kl(&q, &p)
         .unwrap()
         .mean_all()
@@ -378,11 +379,15 @@ fn wm_batch(
     let rewards: Vec<f32> = (0..b * t).map(|i| (i % 5) as f32 * 0.3 - 0.2).collect();
     let mut cont = vec![1.0f32; b * t];
     cont[b * t - 1] = 0.0;
+    let (frame_mask, transition_mask) =
+        dynadreamer_core::wm::model::WmBatch::complete_masks(b, t, &Device::Cpu).unwrap();
     dynadreamer_core::wm::model::WmBatch {
         images,
         actions,
         rewards,
         continues: Tensor::from_vec(cont, (b, t), &Device::Cpu).unwrap(),
+        frame_mask,
+        transition_mask,
         psi,
     }
 }
@@ -610,4 +615,130 @@ fn agent_imagines_in_the_world_model_and_updates_on_the_rollout() {
         "{losses:?}"
     );
     assert!(losses.critic_grad_norm > 0.0 && losses.actor_grad_norm > 0.0);
+}
+
+/// Replaces what row 0 holds from step `from` on: other frames, actions, rewards and
+/// continuation flags.
+fn scramble_tail(
+    batch: &dynadreamer_core::wm::model::WmBatch,
+    from: usize,
+) -> dynadreamer_core::wm::model::WmBatch {
+    let (b, t) = batch.continues.dims2().unwrap();
+    let replace = |x: &Tensor, by: &Tensor| -> Tensor {
+        let row = x.narrow(0, 0, 1).unwrap();
+        let row = Tensor::cat(
+            &[
+                row.narrow(1, 0, from).unwrap(),
+                by.narrow(0, 0, 1)
+                    .unwrap()
+                    .narrow(1, from, t - from)
+                    .unwrap(),
+            ],
+            1,
+        )
+        .unwrap();
+        Tensor::cat(&[row, x.narrow(0, 1, b - 1).unwrap()], 0).unwrap()
+    };
+    let mut rewards = batch.rewards.clone();
+    for r in &mut rewards[from..t] {
+        *r = 25.0;
+    }
+    dynadreamer_core::wm::model::WmBatch {
+        images: replace(&batch.images, &batch.images.affine(-1.0, 1.0).unwrap()),
+        actions: replace(&batch.actions, &batch.actions.neg().unwrap()),
+        rewards,
+        continues: replace(&batch.continues, &batch.continues.zeros_like().unwrap()),
+        frame_mask: batch.frame_mask.clone(),
+        transition_mask: batch.transition_mask.clone(),
+        psi: batch.psi.clone(),
+    }
+}
+
+#[test]
+fn padding_after_an_episode_end_is_masked_out_of_every_world_model_loss() {
+    use dynadreamer_core::wm::model::{WmConfig, WorldModel};
+    let config = WmConfig::smoke();
+    let (b, t) = (config.batch, config.seq_len);
+    let params = Params::seeded(9, &Device::Cpu);
+    let wm = WorldModel::new(&params, config.clone()).unwrap();
+    let psi = randn(&[b, t, config.context], 32);
+    let mut batch = wm_batch(&config, Some(psi));
+    // A few updates first, so that no zero-initialised head reads the same for any target.
+    let mut opt = dynadreamer_core::optim::Adam::new(params.vars().into_values(), 1e-2).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    for _ in 0..3 {
+        let l = wm.losses(&batch, &mut rng).unwrap();
+        opt.step(&l.total.backward().unwrap()).unwrap();
+    }
+    // Row 0's episode ends at step 4: frames 0..=4 are real, transitions 0..4.
+    let last = 4;
+    let mask = |upto: usize| -> Tensor {
+        let v: Vec<f32> = (0..b * t)
+            .map(|i| f32::from(u8::from(i >= t || i < upto)))
+            .collect();
+        Tensor::from_vec(v, (b, t), &Device::Cpu).unwrap()
+    };
+    batch.frame_mask = mask(last + 1);
+    batch.transition_mask = mask(last);
+    let losses = |batch: &dynadreamer_core::wm::model::WmBatch| -> Vec<f32> {
+        let l = wm.losses(batch, &mut ChaCha8Rng::seed_from_u64(3)).unwrap();
+        [
+            &l.reconstruction,
+            &l.reward,
+            &l.continuation,
+            &l.dynamics,
+            &l.representation,
+            &l.kl,
+        ]
+        .iter()
+        .map(|x| x.to_scalar::<f32>().unwrap())
+        .collect()
+    };
+    let masked = losses(&batch);
+    // The frames after the last observation and the transition out of it do not count.
+    let mut scrambled = scramble_tail(&batch, last + 1);
+    let mut rewards = scrambled.rewards.clone();
+    rewards[last] = -40.0;
+    scrambled.rewards = rewards;
+    let after = losses(&scrambled);
+    for (name, (x, y)) in [
+        "reconstruction",
+        "reward",
+        "continuation",
+        "dynamics",
+        "rep",
+        "kl",
+    ]
+    .iter()
+    .zip(masked.iter().zip(&after))
+    {
+        assert!(
+            (x - y).abs() <= 1e-5 * x.abs().max(1.0),
+            "{name}: {x} vs {y}"
+        );
+    }
+    // Without the masks the same change moves every loss.
+    let (frames, transitions) =
+        dynadreamer_core::wm::model::WmBatch::complete_masks(b, t, &Device::Cpu).unwrap();
+    let complete = |mut batch: dynadreamer_core::wm::model::WmBatch| {
+        batch.frame_mask = frames.clone();
+        batch.transition_mask = transitions.clone();
+        losses(&batch)
+    };
+    let before = complete(batch.clone());
+    let changed = complete(scrambled);
+    // (The free-bits-clipped dynamics and representation terms of a fresh model sit at their
+    // floor either way; the raw KL shows the prior's change.)
+    for (i, name) in [
+        (0, "reconstruction"),
+        (1, "reward"),
+        (2, "continuation"),
+        (5, "kl"),
+    ] {
+        let (x, y) = (before[i], changed[i]);
+        assert!(
+            (x - y).abs() > 1e-4 * x.abs().max(1.0),
+            "{name}: {x} vs {y}"
+        );
+    }
 }

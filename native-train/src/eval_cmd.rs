@@ -30,6 +30,11 @@ fn nullable<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f64, 
     Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
+/// A figure an older eval.json does not hold reads as unmeasured.
+fn unmeasured() -> f64 {
+    f64::NAN
+}
+
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct StateMae {
     #[serde(deserialize_with = "nullable")]
@@ -69,6 +74,17 @@ pub struct ConditionMetrics {
     pub bev_mae: f64,
     #[serde(deserialize_with = "nullable")]
     pub kl: f64,
+    /// The world model's continuation head ĉ_t = P(x_{t+1} is not terminal) on the driven
+    /// episodes: mean over the transitions into a terminal state (collision, out of lane,
+    /// arrival; ideal 0) and over every other transition (ideal 1). Imagined returns see an episode end only
+    /// through ĉ.
+    #[serde(default = "unmeasured", deserialize_with = "nullable")]
+    pub continue_at_end: f64,
+    #[serde(default = "unmeasured", deserialize_with = "nullable")]
+    pub continue_elsewhere: f64,
+    /// Mean |r̂_t − r_t| of the reward head on the driven episodes.
+    #[serde(default = "unmeasured", deserialize_with = "nullable")]
+    pub reward_error: f64,
     pub state_mae: StateMae,
     #[serde(deserialize_with = "nullable")]
     pub param_rel_err: f64,
@@ -197,6 +213,9 @@ fn evaluate_condition(
         psnr: nan,
         bev_mae: nan,
         kl: nan,
+        continue_at_end: nan,
+        continue_elsewhere: nan,
+        reward_error: nan,
         state_mae: StateMae {
             h1: nan,
             h3: nan,
@@ -208,6 +227,7 @@ fn evaluate_condition(
         ..Default::default()
     };
     let (mut heading, mut lateral, mut jerk, mut speed) = (vec![], vec![], vec![], vec![]);
+    let (mut continue_at_end, mut continue_elsewhere, mut reward_error) = (vec![], vec![], vec![]);
     let mut trace = EpisodeTrace::default();
     for episode in 0..episodes {
         let (mut obs, info) = env.reset(seed + episode as u64, &options)?;
@@ -228,6 +248,17 @@ fn evaluate_condition(
                 &mut actor_rng,
             )?;
             let step = env.step([action[0] as f64, action[1] as f64])?;
+            let (predicted_reward, predicted_continue) =
+                run.wm.reward_and_continue(driver.hidden())?;
+            reward_error.push(
+                (predicted_reward.flatten_all()?.to_vec1::<f32>()?[0] as f64 - step.reward).abs(),
+            );
+            let predicted_continue = predicted_continue.flatten_all()?.to_vec1::<f32>()?[0] as f64;
+            if step.info.end.is_some_and(|e| e.terminated()) {
+                continue_at_end.push(predicted_continue);
+            } else {
+                continue_elsewhere.push(predicted_continue);
+            }
             if episode == 0 {
                 trace.theta_hat.extend(driver.theta_hat);
                 trace.lateral_deviation.push(step.info.lateral_deviation);
@@ -276,6 +307,16 @@ fn evaluate_condition(
     m.lateral_deviation = metrics::mean(&lateral);
     m.jerk = metrics::mean(&jerk);
     m.speed = metrics::mean(&speed);
+    let mean_or_unmeasured = |xs: &[f64]| {
+        if xs.is_empty() {
+            nan
+        } else {
+            metrics::mean(xs)
+        }
+    };
+    m.continue_at_end = mean_or_unmeasured(&continue_at_end);
+    m.continue_elsewhere = mean_or_unmeasured(&continue_elsewhere);
+    m.reward_error = mean_or_unmeasured(&reward_error);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5e9);
     let long_enough = data.episodes.iter().any(|e| e.len >= 24);
     if long_enough {

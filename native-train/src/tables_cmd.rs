@@ -204,6 +204,36 @@ pub fn tables(runs: &[(String, EvalReport)]) -> String {
 
     let _ = writeln!(
         out,
+        "\n## World-model heads on the driven episodes (not in the paper)\n\n\
+         ĉ is the continuation head's P(next state not terminal): at the transitions into a \
+         terminal state it should be near 0, elsewhere near 1; imagined returns see an episode \
+         end only through it. |r̂−r| is the reward head's mean absolute error.\n"
+    );
+    let mut head = vec!["Method".to_string()];
+    for c in ["S1", "S2", "S3"] {
+        for m in ["ĉ at end↓", "ĉ elsewhere↑", "|r̂−r|↓"] {
+            head.push(format!("{c} {m}"));
+        }
+    }
+    out += &row(&head);
+    out += &row(&vec!["---".to_string(); head.len()]);
+    for run in runs {
+        let mut cells = vec![label(run)];
+        for c in ["S1", "S2", "S3"] {
+            match run.1.conditions.get(c) {
+                Some(m) => {
+                    for x in [m.continue_at_end, m.continue_elsewhere, m.reward_error] {
+                        cells.push(cell(x, 3));
+                    }
+                }
+                None => cells.extend(std::iter::repeat_n("–".to_string(), 3)),
+            }
+        }
+        out += &row(&cells);
+    }
+
+    let _ = writeln!(
+        out,
         "\n## Driving quality, pooled zero-shot S2+S3 (Fig. fig:driving_metrics)\n"
     );
     out += "| Method | lateral deviation (m)↓ | heading error (rad)↓ | jerk (m/s³)↓ | speed (m/s) |\n|---|---|---|---|---|\n";
@@ -351,5 +381,20 @@ mod tests {
             .expect("the pooled KL row");
         assert!(bev.contains("| – |"), "{bev}");
         assert!(text.contains("paper: DynaDreamer"));
+    }
+
+    #[test]
+    fn an_eval_json_from_before_the_head_diagnostics_reads_them_as_unmeasured() {
+        let mut value = serde_json::to_value(report()).unwrap();
+        for (_, m) in value["conditions"].as_object_mut().unwrap() {
+            let m = m.as_object_mut().unwrap();
+            for key in ["continue_at_end", "continue_elsewhere", "reward_error"] {
+                assert!(m.remove(key).is_some(), "{key} is written");
+            }
+        }
+        let back: EvalReport = serde_json::from_value(value).unwrap();
+        assert!(back.conditions["S1"].continue_at_end.is_nan());
+        assert!(back.conditions["S3"].reward_error.is_nan());
+        assert_eq!(back.conditions["S3"].kl, 6.0);
     }
 }

@@ -545,7 +545,7 @@ pub fn train(
                 &config.wm,
                 model.filter(|_| uses_psi(config.wm.variant)),
             )?;
-            let starts = sampler.random_starts(config.wm.batch, &mut rng);
+            let starts = sampler.training_starts(config.wm.batch, &mut rng);
             let batch = sampler.batch(&starts, &config.wm, &device)?;
             let l = wm.losses(&batch, &mut wm_rng)?;
             let grads = l.total.backward()?;
@@ -555,66 +555,74 @@ pub fn train(
 
             let t_agent = Instant::now();
             // Imagination starts from every K_ctx window of the batch (its posterior samples,
-            // so the encoder does not run again): B·(T − K_ctx + 1) starts.
+            // so the encoder does not run again) whose last context step has a successor in
+            // its episode: up to B·(T − K_ctx + 1) starts, none from a terminal observation or
+            // from the padding after one.
             let k_ctx = rc.imagination_context;
             let t_len = config.wm.seq_len;
-            let offsets: Vec<usize> = (0..=t_len - k_ctx).collect();
+            let has_successor = batch.transition_mask.to_vec2::<f32>()?;
+            // (offset, row) of each start, offset-major.
+            let chosen: Vec<(usize, usize)> = (0..=t_len - k_ctx)
+                .flat_map(|o| (0..starts.len()).map(move |b| (o, b)))
+                .filter(|&(o, b)| has_successor[b][o + k_ctx - 1] > 0.5)
+                .collect();
             let windows = |x: &Tensor| -> Result<Tensor> {
-                let parts: Vec<Tensor> = offsets
+                let parts: Vec<Tensor> = chosen
                     .iter()
-                    .map(|&o| x.narrow(1, o, k_ctx))
+                    .map(|&(o, b)| x.narrow(0, b, 1)?.narrow(1, o, k_ctx))
                     .collect::<candle_core::Result<_>>()?;
                 Ok(Tensor::cat(&parts, 0)?)
             };
-            let latents = windows(&l.latents)?;
-            let actions = windows(&batch.actions)?;
-            let psi = batch.psi.as_ref().map(&windows).transpose()?;
-            let rollout = match (&ego, uses_psi(config.wm.variant)) {
-                (Some(trainer), true) => {
-                    let e = &trainer.model;
-                    let k = e.config.window;
-                    let (mut ws, mut wa) = (Vec::new(), Vec::new());
-                    // Window order matches `windows`: offset-major, then batch.
-                    for &o in &offsets {
-                        for &s in &starts {
-                            replay.window_into(s + o + k_ctx - 1, k, &mut ws, &mut wa);
+            let rollout = if chosen.is_empty() {
+                None
+            } else {
+                let latents = windows(&l.latents)?;
+                let actions = windows(&batch.actions)?;
+                let psi = batch.psi.as_ref().map(&windows).transpose()?;
+                Some(match (&ego, uses_psi(config.wm.variant)) {
+                    (Some(trainer), true) => {
+                        let e = &trainer.model;
+                        let k = e.config.window;
+                        let (mut ws, mut wa) = (Vec::new(), Vec::new());
+                        for &(o, b) in &chosen {
+                            replay.window_into(starts[b] + o + k_ctx - 1, k, &mut ws, &mut wa);
                         }
+                        let n = chosen.len();
+                        let mut ctx = e.imagination_start(
+                            &Tensor::from_vec(ws, (n, k, 6), &device)?,
+                            &Tensor::from_vec(wa, (n, k, 2), &device)?,
+                        )?;
+                        agent.imagine(
+                            &wm,
+                            WarmUp {
+                                context: ContextInput::Latents(&latents),
+                                actions: &actions,
+                                psi: psi.as_ref(),
+                            },
+                            rc.imagination_horizon,
+                            &mut wm_rng,
+                            &mut actor_rng,
+                            |_p, a, alive| {
+                                ctx = e.imagine_step(&ctx, a, Some(alive))?;
+                                Ok(ctx.psi.clone())
+                            },
+                        )?
                     }
-                    let b = starts.len() * offsets.len();
-                    let mut ctx = e.imagination_start(
-                        &Tensor::from_vec(ws, (b, k, 6), &device)?,
-                        &Tensor::from_vec(wa, (b, k, 2), &device)?,
-                    )?;
-                    agent.imagine(
+                    _ => agent.imagine(
                         &wm,
                         WarmUp {
                             context: ContextInput::Latents(&latents),
                             actions: &actions,
-                            psi: psi.as_ref(),
+                            psi: None,
                         },
                         rc.imagination_horizon,
                         &mut wm_rng,
                         &mut actor_rng,
-                        |_p, a, alive| {
-                            ctx = e.imagine_step(&ctx, a, Some(alive))?;
-                            Ok(ctx.psi.clone())
-                        },
-                    )?
-                }
-                _ => agent.imagine(
-                    &wm,
-                    WarmUp {
-                        context: ContextInput::Latents(&latents),
-                        actions: &actions,
-                        psi: None,
-                    },
-                    rc.imagination_horizon,
-                    &mut wm_rng,
-                    &mut actor_rng,
-                    |p, _, _| Ok(p.clone()),
-                )?,
+                        |p, _, _| Ok(p.clone()),
+                    )?,
+                })
             };
-            let agent_losses = agent.update(&rollout)?;
+            let agent_losses = rollout.map(|r| agent.update(&r)).transpose()?;
             seconds_agent += t_agent.elapsed().as_secs_f64();
             updates += 1;
             if updates.is_multiple_of(rc.log_every.max(1)) {

@@ -166,6 +166,12 @@ impl Driver {
         })
     }
 
+    /// h_t of the last token fed, (1, width): what the reward and continuation heads read
+    /// for the transition out of x_t.
+    pub fn hidden(&self) -> &Tensor {
+        &self.hidden
+    }
+
     /// Tokens fed so far this episode.
     pub fn steps(&self) -> usize {
         self.tokens.len()

@@ -73,10 +73,17 @@ impl TwoHot {
     }
 }
 
-/// Cross-entropy of logits (n, bins) against two-hot targets (n, bins), mean over n.
-pub fn two_hot_loss(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
+/// Cross-entropy of logits (n, bins) against two-hot targets (n, bins), one per row: (n).
+pub fn two_hot_nll(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
     let log_probs = candle_nn::ops::log_softmax(logits, D::Minus1)?;
-    (targets * log_probs)?.sum(D::Minus1)?.neg()?.mean_all()
+    (targets * log_probs)?.sum(D::Minus1)?.neg()
+}
+
+/// Mean of `x` over the entries where `mask` (same shape, 0 or 1) is 1; 0 where the mask is
+/// empty, so that a batch without a single valid entry adds nothing instead of NaN.
+pub fn masked_mean(x: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    let count = mask.sum_all()?.to_scalar::<f32>()?;
+    (x * mask)?.sum_all()? / f64::from(count.max(1.0))
 }
 
 /// Probabilities of a categorical latent with `groups` × `classes` logits (..., groups, classes),
@@ -119,18 +126,20 @@ pub fn categorical_kl(p: &Tensor, q: &Tensor) -> Result<Tensor> {
 }
 
 /// The two KL terms of Eq. `eq:wm-loss` with free bits: L_dyn = max(1, KL[sg(q) ‖ p]) and
-/// L_rep = max(1, KL[q ‖ sg(p)]), per sample then averaged. Also returns the mean raw KL.
+/// L_rep = max(1, KL[q ‖ sg(p)]), per sample then averaged over the samples where `mask`
+/// (the KL's shape, 0 or 1) is 1. Also returns the mean raw KL over them.
 pub fn kl_losses(
     posterior: &Tensor,
     prior: &Tensor,
     free_bits: f64,
+    mask: &Tensor,
 ) -> Result<(Tensor, Tensor, Tensor)> {
     let dyn_kl = categorical_kl(&posterior.detach(), prior)?;
     let rep_kl = categorical_kl(posterior, &prior.detach())?;
-    let raw = dyn_kl.detach().mean_all()?;
+    let raw = masked_mean(&dyn_kl.detach(), mask)?;
     Ok((
-        dyn_kl.maximum(free_bits)?.mean_all()?,
-        rep_kl.maximum(free_bits)?.mean_all()?,
+        masked_mean(&dyn_kl.maximum(free_bits)?, mask)?,
+        masked_mean(&rep_kl.maximum(free_bits)?, mask)?,
         raw,
     ))
 }

@@ -4,11 +4,13 @@
 //! ψ enters detached (stop-gradient): through AdaLN/PreMod for DynaDreamer, concatenated at the
 //! stem for `no-modulation`, not at all for `storm` and `vd-storm`.
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{DType, Result, Tensor, D};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::dist::{kl_losses, straight_through_sample, two_hot_loss, unimix_probs, TwoHot};
+use super::dist::{
+    kl_losses, masked_mean, straight_through_sample, two_hot_nll, unimix_probs, TwoHot,
+};
 use super::tokenizer::{Tokenizer, TokenizerConfig};
 use super::transformer::{BlockKind, KvCache, Transformer, TransformerConfig};
 use crate::nn::{layer_norm, silu_with, Activation, Kernels, Linear, Mlp, Params};
@@ -147,6 +149,7 @@ impl WmConfig {
 }
 
 /// A training batch of sequences, all f32.
+#[derive(Clone)]
 pub struct WmBatch {
     /// (B, T, 3, H, W) in [0, 1].
     pub images: Tensor,
@@ -156,11 +159,30 @@ pub struct WmBatch {
     pub rewards: Vec<f32>,
     /// (B, T): 1 where the episode continues after step t.
     pub continues: Tensor,
+    /// (B, T): 1 where frame t is a real observation, 0 where a sequence that outran its
+    /// episode is padded (reconstruction, and the prior of frame t).
+    pub frame_mask: Tensor,
+    /// (B, T): 1 where step t has a successor in its episode (reward, continuation, the prior
+    /// from h_t); 0 at the episode's last observation and in the padding.
+    pub transition_mask: Tensor,
     /// ψ_t (B, T, |ψ|), already detached; ignored by `storm` and `vd-storm`.
     pub psi: Option<Tensor>,
 }
 
 impl WmBatch {
+    /// Both masks all ones: every sequence of `(b, t)` lies inside its episode and does not
+    /// reach its last observation.
+    pub fn complete_masks(
+        b: usize,
+        t: usize,
+        device: &candle_core::Device,
+    ) -> Result<(Tensor, Tensor)> {
+        Ok((
+            Tensor::ones((b, t), DType::F32, device)?,
+            Tensor::ones((b, t), DType::F32, device)?,
+        ))
+    }
+
     /// The first `k` steps of frames, actions and ψ: an imagination's warm-up context.
     pub fn prefix(&self, k: usize) -> Result<(Tensor, Tensor, Option<Tensor>)> {
         Ok((
@@ -329,30 +351,43 @@ impl WorldModel {
         let z = straight_through_sample(&posterior, rng)?.reshape((b * t, c.latent()))?;
         mark(WmPhase::Encoder);
         let decoded = self.tokenizer.decode(&z)?;
-        let reconstruction = self.tokenizer.reconstruction_loss(&decoded, &frames)?;
+        let frame_mask = batch.frame_mask.flatten_all()?;
+        let transition_mask = batch.transition_mask.flatten_all()?;
+        let reconstruction = masked_mean(
+            &self.tokenizer.reconstruction_per_frame(&decoded, &frames)?,
+            &frame_mask,
+        )?;
         mark(WmPhase::Decoder);
         let z = z.reshape((b, t, c.latent()))?;
         let psi = batch.psi.as_ref().map(Tensor::detach);
         let tokens = self.embed(&z, &batch.actions, psi.as_ref())?;
         let h = self.sequence(&tokens, psi.as_ref(), &mut KvCache::new())?;
         mark(WmPhase::Transformer);
-        // Prior from h_t against the posterior of t + 1.
+        // Prior from h_t against the posterior of t + 1, where step t has a successor.
         let prior = self.prior(&h.narrow(1, 0, t - 1)?)?;
         let post_next = posterior
             .reshape((b, t, c.groups, c.classes))?
             .narrow(1, 1, t - 1)?;
-        let (dynamics, representation, kl) = kl_losses(&post_next, &prior, self.config.free_bits)?;
+        let prior_mask = batch.transition_mask.narrow(1, 0, t - 1)?;
+        let (dynamics, representation, kl) =
+            kl_losses(&post_next, &prior, self.config.free_bits, &prior_mask)?;
         let reward_targets = self.two_hot.encode_batch(&batch.rewards, h.device())?;
         let reward_logits = self
             .reward_head
             .forward(&h)?
             .reshape((b * t, self.config.reward_bins))?;
-        let reward = two_hot_loss(&reward_logits, &reward_targets)?;
+        let reward = masked_mean(
+            &two_hot_nll(&reward_logits, &reward_targets)?,
+            &transition_mask,
+        )?;
         let logit = self.continue_head.forward(&h)?.squeeze(D::Minus1)?;
         // Binary cross-entropy with logits: softplus(x) − y·x, softplus(x) = relu(x) +
         // ln(1 + e^{−|x|}) so that it cannot overflow.
         let softplus = (logit.relu()? + (logit.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
-        let continuation = (softplus - batch.continues.mul(&logit)?)?.mean_all()?;
+        let continuation = masked_mean(
+            &(softplus - batch.continues.mul(&logit)?)?.flatten_all()?,
+            &transition_mask,
+        )?;
         let total = reconstruction.add(&reward)?.add(&continuation)?;
         let total = total.add(&dynamics.affine(self.config.beta_dyn, 0.0)?)?;
         let total = total.add(&representation.affine(self.config.beta_rep, 0.0)?)?;

@@ -176,8 +176,12 @@ impl Tokenizer {
 
     /// Σ over pixels and channels of (x̂ − x)², averaged over the batch.
     pub fn reconstruction_loss(&self, decoded: &Tensor, images: &Tensor) -> Result<Tensor> {
-        let batch = images.dim(0)?;
-        (decoded - images)?.sqr()?.sum_all()? / batch as f64
+        self.reconstruction_per_frame(decoded, images)?.mean_all()
+    }
+
+    /// Σ over pixels and channels of (x̂ − x)², one per frame: (n).
+    pub fn reconstruction_per_frame(&self, decoded: &Tensor, images: &Tensor) -> Result<Tensor> {
+        (decoded - images)?.sqr()?.flatten_from(1)?.sum(1)
     }
 }
 
