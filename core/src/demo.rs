@@ -103,7 +103,8 @@ fn load(bytes: &[u8], what: &str) -> Result<HashMap<String, Tensor>> {
             "{what} weights: truncated or not safetensors ({e})"
         ))
     })?;
-    tensors
+    crate::quant::dequantise_all(tensors)
+        .map_err(|e| candle_core::Error::Msg(format!("{what} weights: {e}")))?
         .into_iter()
         .map(|(k, t)| Ok((k, t.to_dtype(candle_core::DType::F32)?)))
         .collect()

@@ -15,6 +15,7 @@ pub mod egodyn;
 pub mod metrics;
 pub mod nn;
 pub mod optim;
+pub mod quant;
 pub mod sim;
 pub mod util;
 pub mod wm;

@@ -107,6 +107,9 @@ enum Command {
         /// Store weights as f16.
         #[arg(long)]
         half: bool,
+        /// Store the world model's largest matrices (≥ 2^20 entries) as per-row 8-bit.
+        #[arg(long)]
+        q8: bool,
     },
     /// Draw a run's training curves (and failure modes, after eval) as SVG into DIR/report.
     Report {
@@ -500,8 +503,12 @@ fn main() -> Result<()> {
                 None => print!("{text}"),
             }
         }
-        Command::Export { run, out, half } => {
-            let r = dynadreamer_train::export_cmd::export(&run, &out, half)?;
+        Command::Export { run, out, half, q8 } => {
+            let precision = dynadreamer_train::export_cmd::Precision {
+                half,
+                q8_min_entries: q8.then_some(dynadreamer_train::export_cmd::Q8_MIN_ENTRIES),
+            };
+            let r = dynadreamer_train::export_cmd::export(&run, &out, precision)?;
             println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::Bench {

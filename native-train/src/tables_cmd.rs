@@ -207,11 +207,11 @@ pub fn tables(runs: &[(String, EvalReport)]) -> String {
         "\n## World-model heads on the driven episodes (not in the paper)\n\n\
          ĉ is the continuation head's P(next state not terminal): at the transitions into a \
          terminal state it should be near 0, elsewhere near 1; imagined returns see an episode \
-         end only through it. |r̂−r| is the reward head's mean absolute error.\n"
+         end only through it. r̂ MAE is the reward head's mean absolute error per step.\n"
     );
     let mut head = vec!["Method".to_string()];
     for c in ["S1", "S2", "S3"] {
-        for m in ["ĉ at end↓", "ĉ elsewhere↑", "|r̂−r|↓"] {
+        for m in ["ĉ at end↓", "ĉ elsewhere↑", "r̂ MAE↓"] {
             head.push(format!("{c} {m}"));
         }
     }

@@ -120,7 +120,11 @@ fn smoke_run_trains_all_three_modules_and_logs_them() {
     );
     // Export: world model, actor only, ego-dynamics, config and eval; f16 halves the weights.
     let web = dir.join("web");
-    let report = dynadreamer_train::export_cmd::export(&dir, &web, true).unwrap();
+    let f16 = dynadreamer_train::export_cmd::Precision {
+        half: true,
+        q8_min_entries: None,
+    };
+    let report = dynadreamer_train::export_cmd::export(&dir, &web, f16).unwrap();
     let names: Vec<&str> = report.files.iter().map(|(n, _)| n.as_str()).collect();
     for f in [
         "actor.safetensors",
@@ -154,7 +158,58 @@ fn smoke_run_trains_all_three_modules_and_logs_them() {
     )
     .unwrap();
     let mut session = Session::new(models, "urban", "Microlino", 5, 3).unwrap();
-    assert_eq!(session.tick().unwrap().imagined.len(), 3);
+    let tick = session.tick().unwrap();
+    assert_eq!(tick.imagined.len(), 3);
+    // 8-bit matrices (a low threshold: the smoke preset's matrices are small) load in place of
+    // the f16 ones, are a quarter of their f32 size, and the same tick imagines nearly the
+    // same frames.
+    let web_q8 = dir.join("web-q8");
+    let q8 = dynadreamer_train::export_cmd::Precision {
+        half: true,
+        q8_min_entries: Some(2048),
+    };
+    dynadreamer_train::export_cmd::export(&dir, &web_q8, q8).unwrap();
+    let stored =
+        candle_core::safetensors::load(web_q8.join("wm.safetensors"), &candle_core::Device::Cpu)
+            .unwrap();
+    let quantised: Vec<&String> = stored.keys().filter(|k| k.ends_with(".q8")).collect();
+    assert!(!quantised.is_empty(), "{:?}", stored.keys());
+    let read_q8 = |f: &str| std::fs::read(web_q8.join(f)).unwrap();
+    assert!(read_q8("wm.safetensors").len() < read("wm.safetensors").len());
+    let card: ModelCard =
+        serde_json::from_str(&std::fs::read_to_string(web_q8.join("config.json")).unwrap())
+            .unwrap();
+    let models = Models::from_bytes(
+        card,
+        &read_q8("wm.safetensors"),
+        Some(&read_q8("actor.safetensors")),
+        Some(&read_q8("egodyn.safetensors")),
+    )
+    .unwrap();
+    let tick_q8 = Session::new(models, "urban", "Microlino", 5, 3)
+        .unwrap()
+        .tick()
+        .unwrap();
+    let mean_abs = |a: &[u8], b: &[u8]| -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (f64::from(*x) - f64::from(*y)).abs())
+            .sum::<f64>()
+            / a.len() as f64
+    };
+    for (a, b) in tick.imagined.iter().zip(&tick_q8.imagined) {
+        let d = mean_abs(a, b);
+        assert!(d < 2.0, "imagined frames differ by {d} grey levels");
+    }
+    // A truncated 8-bit file is refused with an error naming the weights.
+    let bytes = read_q8("wm.safetensors");
+    let card: ModelCard =
+        serde_json::from_str(&std::fs::read_to_string(web_q8.join("config.json")).unwrap())
+            .unwrap();
+    let e = Models::from_bytes(card, &bytes[..bytes.len() / 2], None, None)
+        .err()
+        .expect("truncated");
+    assert!(e.to_string().contains("world-model"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
