@@ -617,7 +617,7 @@ fn agent_imagines_in_the_world_model_and_updates_on_the_rollout() {
     assert!(losses.critic_grad_norm > 0.0 && losses.actor_grad_norm > 0.0);
 }
 
-/// Replaces what row 0 holds from step `from` on: other frames, actions, rewards and
+/// Replaces what row 0 holds from step `from` on: other frames, actions, ψ, rewards and
 /// continuation flags.
 fn scramble_tail(
     batch: &dynadreamer_core::wm::model::WmBatch,
@@ -650,7 +650,7 @@ fn scramble_tail(
         continues: replace(&batch.continues, &batch.continues.zeros_like().unwrap()),
         frame_mask: batch.frame_mask.clone(),
         transition_mask: batch.transition_mask.clone(),
-        psi: batch.psi.clone(),
+        psi: batch.psi.as_ref().map(|p| replace(p, &p.neg().unwrap())),
     }
 }
 
@@ -696,10 +696,21 @@ fn padding_after_an_episode_end_is_masked_out_of_every_world_model_loss() {
     };
     let masked = losses(&batch);
     // The frames after the last observation and the transition out of it do not count.
+    // Nor does what the token of the last observation carries beyond its frame: its action,
+    // ψ, reward and continuation flag.
     let mut scrambled = scramble_tail(&batch, last + 1);
-    let mut rewards = scrambled.rewards.clone();
-    rewards[last] = -40.0;
-    scrambled.rewards = rewards;
+    scrambled.rewards[last] = -40.0;
+    let last_step = |x: &Tensor, by: f64| -> Tensor {
+        let mut v = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let width = v.len() / (b * t);
+        for w in &mut v[last * width..(last + 1) * width] {
+            *w = by as f32 - *w;
+        }
+        Tensor::from_vec(v, x.dims(), &Device::Cpu).unwrap()
+    };
+    scrambled.actions = last_step(&scrambled.actions, 0.3);
+    scrambled.continues = last_step(&scrambled.continues, 1.0);
+    scrambled.psi = scrambled.psi.as_ref().map(|p| last_step(p, 0.7));
     let after = losses(&scrambled);
     for (name, (x, y)) in [
         "reconstruction",

@@ -345,9 +345,9 @@ pub fn train(
 ) -> Result<TrainSummary> {
     let rc = &config.run;
     let scenario = Scenario::parse(&rc.scenario).map_err(anyhow::Error::msg)?;
-    if rc.imagination_context > config.wm.seq_len {
+    if rc.imagination_context == 0 || rc.imagination_context > config.wm.seq_len {
         bail!(
-            "run.imagination_context {} exceeds wm.seq_len {}",
+            "run.imagination_context {} must be between 1 and wm.seq_len {}",
             rc.imagination_context,
             config.wm.seq_len
         );

@@ -674,14 +674,19 @@ pub fn split_metrics(
             .mean_all()?
             .to_scalar::<f32>()? as f64
             / sequences as f64;
+        // Over the steps with a successor (not a window's final observation of its episode).
         let (reward, _) = wm.reward_and_continue(&h)?;
         let reward = reward.flatten_all()?.to_vec1::<f32>()?;
-        m.reward_mae += reward
+        let has_successor = batch.transition_mask.flatten_all()?.to_vec1::<f32>()?;
+        let (error, count) = reward
             .iter()
             .zip(&batch.rewards)
-            .map(|(p, r)| (p - r).abs() as f64)
-            .sum::<f64>()
-            / (t * sequences) as f64;
+            .zip(&has_successor)
+            .filter(|(_, &valid)| valid > 0.5)
+            .fold((0.0f64, 0usize), |(e, n), ((p, r), _)| {
+                (e + (p - r).abs() as f64, n + 1)
+            });
+        m.reward_mae += error / count.max(1) as f64 / sequences as f64;
         let out = open_loop(wm, data, egodyn, &batch, starts[0], horizon, rng)?;
         for (j, &hz) in HORIZONS.iter().enumerate() {
             let z = &out.latents[hz - 1];

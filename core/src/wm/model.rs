@@ -160,10 +160,10 @@ pub struct WmBatch {
     /// (B, T): 1 where the episode continues after step t.
     pub continues: Tensor,
     /// (B, T): 1 where frame t is a real observation, 0 where a sequence that outran its
-    /// episode is padded (reconstruction, and the prior of frame t).
+    /// episode is padded (reconstruction).
     pub frame_mask: Tensor,
-    /// (B, T): 1 where step t has a successor in its episode (reward, continuation, the prior
-    /// from h_t); 0 at the episode's last observation and in the padding.
+    /// (B, T): 1 where step t has a successor in its episode (reward, continuation, and the
+    /// prior from h_t of frame t + 1); 0 at the episode's last observation and in the padding.
     pub transition_mask: Tensor,
     /// ψ_t (B, T, |ψ|), already detached; ignored by `storm` and `vd-storm`.
     pub psi: Option<Tensor>,
