@@ -10,7 +10,7 @@
 
 use std::collections::HashMap;
 
-use candle_core::{DType, Device, Error, Result, Tensor};
+use candle_core::{DType, Error, Result, Tensor};
 
 pub const Q8_SUFFIX: &str = ".q8";
 pub const SCALE_SUFFIX: &str = ".q8_scale";
@@ -54,7 +54,7 @@ pub fn dequantise_rows(q: &Tensor, scale: &Tensor) -> Result<Tensor> {
         .zip(&scales)
         .flat_map(|(row, s)| row.iter().map(move |&b| (f32::from(b) - 128.0) * s))
         .collect();
-    Tensor::from_vec(values, (rows, cols), &Device::Cpu)
+    Tensor::from_vec(values, (rows, cols), q.device())
 }
 
 /// Replaces every `name.q8` / `name.q8_scale` pair of `tensors` by `name` in f32; a q8 matrix
@@ -90,6 +90,7 @@ pub fn dequantise_all(mut tensors: HashMap<String, Tensor>) -> Result<HashMap<St
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::Device;
 
     #[test]
     fn round_trip_is_within_half_a_step_of_each_rows_scale() {

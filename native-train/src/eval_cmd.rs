@@ -76,8 +76,8 @@ pub struct ConditionMetrics {
     pub kl: f64,
     /// The world model's continuation head ĉ_t = P(x_{t+1} is not terminal) on the driven
     /// episodes: mean over the transitions into a terminal state (collision, out of lane,
-    /// arrival; ideal 0) and over every other transition (ideal 1). Imagined returns see an episode end only
-    /// through ĉ.
+    /// arrival; ideal 0) and over every other transition (ideal 1). Imagined returns see an
+    /// episode end only through ĉ.
     #[serde(default = "unmeasured", deserialize_with = "nullable")]
     pub continue_at_end: f64,
     #[serde(default = "unmeasured", deserialize_with = "nullable")]

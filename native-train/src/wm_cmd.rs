@@ -440,7 +440,8 @@ impl<'a> SequenceSampler<'a> {
                 let k = e.config.window;
                 let (mut ws, mut wa) = (Vec::new(), Vec::new());
                 for &start in starts {
-                    let last = d.episode(start).start + d.episode(start).len - 1;
+                    let ep = d.episode(start);
+                    let last = ep.start + ep.len - 1;
                     for i in start..start + t {
                         d.window_into(i.min(last), k, &mut ws, &mut wa);
                     }

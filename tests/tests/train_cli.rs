@@ -147,22 +147,25 @@ fn smoke_run_trains_all_three_modules_and_logs_them() {
     assert!(half < full * 6 / 10, "{half} vs {full}");
     // The demo loads the export: its session drives with the exported actor.
     use dynadreamer_core::demo::{ModelCard, Models, Session};
-    let card: ModelCard =
-        serde_json::from_str(&std::fs::read_to_string(web.join("config.json")).unwrap()).unwrap();
-    let read = |f: &str| std::fs::read(web.join(f)).unwrap();
-    let models = Models::from_bytes(
-        card,
-        &read("wm.safetensors"),
-        Some(&read("actor.safetensors")),
-        Some(&read("egodyn.safetensors")),
-    )
-    .unwrap();
-    let mut session = Session::new(models, "urban", "Microlino", 5, 3).unwrap();
+    let card_of = |export: &std::path::Path| -> ModelCard {
+        serde_json::from_str(&std::fs::read_to_string(export.join("config.json")).unwrap()).unwrap()
+    };
+    let models_of = |export: &std::path::Path| -> Models {
+        let read = |f: &str| std::fs::read(export.join(f)).unwrap();
+        Models::from_bytes(
+            card_of(export),
+            &read("wm.safetensors"),
+            Some(&read("actor.safetensors")),
+            Some(&read("egodyn.safetensors")),
+        )
+        .unwrap()
+    };
+    let wm_bytes = |export: &std::path::Path| std::fs::read(export.join("wm.safetensors")).unwrap();
+    let mut session = Session::new(models_of(&web), "urban", "Microlino", 5, 3).unwrap();
     let tick = session.tick().unwrap();
     assert_eq!(tick.imagined.len(), 3);
     // 8-bit matrices (a low threshold: the smoke preset's matrices are small) load in place of
-    // the f16 ones, are a quarter of their f32 size, and the same tick imagines nearly the
-    // same frames.
+    // the f16 ones, make the file smaller, and the same tick imagines nearly the same frames.
     let web_q8 = dir.join("web-q8");
     let q8 = dynadreamer_train::export_cmd::Precision {
         half: true,
@@ -174,19 +177,8 @@ fn smoke_run_trains_all_three_modules_and_logs_them() {
             .unwrap();
     let quantised: Vec<&String> = stored.keys().filter(|k| k.ends_with(".q8")).collect();
     assert!(!quantised.is_empty(), "{:?}", stored.keys());
-    let read_q8 = |f: &str| std::fs::read(web_q8.join(f)).unwrap();
-    assert!(read_q8("wm.safetensors").len() < read("wm.safetensors").len());
-    let card: ModelCard =
-        serde_json::from_str(&std::fs::read_to_string(web_q8.join("config.json")).unwrap())
-            .unwrap();
-    let models = Models::from_bytes(
-        card,
-        &read_q8("wm.safetensors"),
-        Some(&read_q8("actor.safetensors")),
-        Some(&read_q8("egodyn.safetensors")),
-    )
-    .unwrap();
-    let tick_q8 = Session::new(models, "urban", "Microlino", 5, 3)
+    assert!(wm_bytes(&web_q8).len() < wm_bytes(&web).len());
+    let tick_q8 = Session::new(models_of(&web_q8), "urban", "Microlino", 5, 3)
         .unwrap()
         .tick()
         .unwrap();
@@ -202,11 +194,8 @@ fn smoke_run_trains_all_three_modules_and_logs_them() {
         assert!(d < 2.0, "imagined frames differ by {d} grey levels");
     }
     // A truncated 8-bit file is refused with an error naming the weights.
-    let bytes = read_q8("wm.safetensors");
-    let card: ModelCard =
-        serde_json::from_str(&std::fs::read_to_string(web_q8.join("config.json")).unwrap())
-            .unwrap();
-    let e = Models::from_bytes(card, &bytes[..bytes.len() / 2], None, None)
+    let bytes = wm_bytes(&web_q8);
+    let e = Models::from_bytes(card_of(&web_q8), &bytes[..bytes.len() / 2], None, None)
         .err()
         .expect("truncated");
     assert!(e.to_string().contains("world-model"), "{e}");

@@ -137,7 +137,7 @@ fn demo_runs_an_episode_and_rejects_bad_input() {
     assert!(Demo::new(&config, &wm[..wm.len() / 3], Some(agent), Some(ego)).is_err());
 }
 
-/// The committed demo weights (www/weights, `dynadreamer export --half`) loaded from bytes as
+/// The committed demo weights (www/weights, `dynadreamer export --half --q8`) loaded from bytes as
 /// the page loads them: a 50-step Microlino episode with the 16-frame imagined strip, frames of
 /// the right size, imagined frames that are not blank, θ̂ inside the head's range throughout;
 /// the decoder of other workers gives the same frames; truncated weights are an error.
