@@ -131,9 +131,13 @@ fn row(cells: &[String]) -> String {
 /// The markdown tables of `runs` (label, report).
 pub fn tables(runs: &[(String, EvalReport)]) -> String {
     let mut out = String::new();
+    // The run folder's name, not its path: the tables are committed and read elsewhere.
     let label = |(dir, r): &(String, EvalReport)| {
+        let run = std::path::Path::new(dir)
+            .file_name()
+            .map_or(dir.clone(), |n| n.to_string_lossy().into_owned());
         format!(
-            "{} ({} env steps, `{dir}`)",
+            "{} ({} env steps, `{run}`)",
             method(&r.variant),
             r.env_steps
         )

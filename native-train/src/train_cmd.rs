@@ -640,7 +640,7 @@ pub fn train(
                         },
                         "egodyn": ego_losses.map(|e| serde_json::json!({"total": e.total, "aux": e.aux, "param": e.param, "grad_norm": e.grad_norm})),
                         "agent": agent_losses,
-                        "env_steps_per_sec": (step + 1) as f64 / started.elapsed().as_secs_f64(),
+                        "env_steps_per_sec": (step + 1) as f64 / (seconds_before + started.elapsed().as_secs_f64()),
                         "seconds": {"env": seconds_env, "wm": seconds_wm, "agent": seconds_agent},
                     })
                 )?;
