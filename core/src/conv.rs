@@ -358,11 +358,13 @@ fn tap_sum(
     if m == 0 || n == 0 {
         return Ok(out);
     }
-    let tile = (1usize << 16)
-        .div_ceil(m)
-        .next_multiple_of(16)
-        .max(64)
-        .min(n);
+    // Tiles small enough for cache, in an even number of equal widths so that two workers
+    // share them evenly (a 400-column product cut 256 + 144 kept one core idle a third of the
+    // time). The cut depends on the shapes only, never on the thread count, so one and two
+    // threads (and wasm) sum every column in the same order.
+    let cache_tile = (1usize << 16).div_ceil(m).next_multiple_of(16).max(64);
+    let even = n.div_ceil(cache_tile).next_multiple_of(2);
+    let tile = n.div_ceil(even).next_multiple_of(16).max(64).min(n);
     let tiles = n.div_ceil(tile);
     let dst = SharedOut(out.as_mut_ptr());
     let result = Mutex::new(Ok(()));
@@ -687,6 +689,9 @@ fn channel_sums(data: &[f32], channels: usize, plane: usize) -> Vec<f32> {
     sums
 }
 
+/// Elements per parallel chunk of the fused SiLU.
+const SILU_CHUNK: usize = 1 << 14;
+
 /// SiLU after the bias, fused into the op: `apply` keeps the pre-activation for `grad`.
 #[derive(Default)]
 struct FusedSilu {
@@ -702,16 +707,15 @@ impl FusedSilu {
         }
     }
 
-    fn apply(&self, y: &mut [f32]) {
+    fn apply(&self, y: &mut Vec<f32>) {
         if !self.enabled {
             return;
         }
-        *lock(&self.pre) = Some(y.to_vec());
-        for_each_chunk(y, 1 << 14, |_, chunk| {
-            chunk
-                .iter_mut()
-                .for_each(|v| *v = crate::nn::silu_value(*v));
+        let mut out = vec![0f32; y.len()];
+        for_each_chunk(&mut out, SILU_CHUNK, |i, chunk| {
+            crate::nn::silu_slice(&y[i * SILU_CHUNK..][..chunk.len()], chunk)
         });
+        *lock(&self.pre) = Some(std::mem::replace(y, out));
     }
 
     /// The gradient before the activation, from the gradient after it.
@@ -724,12 +728,13 @@ impl FusedSilu {
             None => return fail("conv: SiLU pre-activation missing (backward ran twice?)".into()),
         };
         let mut out = vec![0f32; g.len()];
-        const CHUNK: usize = 1 << 14;
-        for_each_chunk(&mut out, CHUNK, |i, chunk| {
-            let (pre, g) = (&pre[i * CHUNK..], &g[i * CHUNK..]);
-            for ((d, &p), &g) in chunk.iter_mut().zip(pre).zip(g) {
-                *d = g * crate::nn::silu_derivative(p);
-            }
+        for_each_chunk(&mut out, SILU_CHUNK, |i, chunk| {
+            let n = chunk.len();
+            crate::nn::silu_grad_slice(
+                &pre[i * SILU_CHUNK..][..n],
+                &g[i * SILU_CHUNK..][..n],
+                chunk,
+            )
         });
         Ok(Some(out))
     }

@@ -314,14 +314,76 @@ pub fn silu(x: &Tensor) -> Result<Tensor> {
 
 struct Silu;
 
+/// e^x in f32 without a libm call or a branch, so that element-wise loops over it vectorise:
+/// x = n·ln 2 + r with |r| ≤ ln 2 / 2 (Cody-Waite split of ln 2), e^r from its degree-6 Taylor
+/// polynomial (truncation below 1.2e-7 relative), 2^n from the exponent bits. Inputs are
+/// clamped to [−87, 88], where 2^n stays a normal number. Plain multiplies and adds only, so
+/// every SIMD width (SSE2, AVX2, wasm simd128) gives the same bits.
+#[inline(always)]
+pub(crate) fn exp_f32(x: f32) -> f32 {
+    // Adding and subtracting 1.5·2^23 rounds to the nearest integer.
+    const ROUND: f32 = 12_582_912.0;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * core::f32::consts::LOG2_E + ROUND) - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    // 2^n from the bits of n + 127 + 2^23, an integer whose low mantissa bits are n + 127
+    // (no float-to-int cast, which keeps the loop vectorised).
+    let biased = (n + (127.0 + 8_388_608.0))
+        .to_bits()
+        .wrapping_sub(0x4B00_0000);
+    p * f32::from_bits(biased << 23)
+}
+
+#[inline(always)]
 pub(crate) fn silu_value(x: f32) -> f32 {
-    x / (1.0 + (-x).exp())
+    x / (1.0 + exp_f32(-x))
 }
 
 /// d/dx x·σ(x) = σ(x)·(1 + x·(1 − σ(x))).
+#[inline(always)]
 pub(crate) fn silu_derivative(x: f32) -> f32 {
-    let s = 1.0 / (1.0 + (-x).exp());
+    let s = 1.0 / (1.0 + exp_f32(-x));
     s * (1.0 + x * (1.0 - s))
+}
+
+/// Runs `body` compiled for AVX2 when the CPU has it (8 lanes instead of SSE2's 4); the
+/// results are the same bits either way.
+#[inline(always)]
+fn widest(body: impl FnOnce()) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        fn avx2(body: impl FnOnce()) {
+            body()
+        }
+        // SAFETY: the CPU supports AVX2, checked above.
+        return unsafe { avx2(body) };
+    }
+    body()
+}
+
+/// y = SiLU(x), element by element.
+pub(crate) fn silu_slice(x: &[f32], y: &mut [f32]) {
+    widest(|| {
+        for (y, &x) in y.iter_mut().zip(x) {
+            *y = silu_value(x);
+        }
+    })
+}
+
+/// d = g · SiLU'(x), element by element.
+pub(crate) fn silu_grad_slice(x: &[f32], g: &[f32], d: &mut [f32]) {
+    widest(|| {
+        for ((d, &x), &g) in d.iter_mut().zip(x).zip(g) {
+            *d = g * silu_derivative(x);
+        }
+    })
 }
 
 /// Elements per parallel chunk of an element-wise op.
@@ -340,9 +402,7 @@ impl candle_core::CustomOp1 for Silu {
         let data = conv::cpu_slice(storage, layout, "silu input")?;
         let mut out = vec![0f32; data.len()];
         conv::for_each_chunk(&mut out, CHUNK, |i, chunk| {
-            for (y, &x) in chunk.iter_mut().zip(&data[i * CHUNK..]) {
-                *y = silu_value(x);
-            }
+            silu_slice(&data[i * CHUNK..][..chunk.len()], chunk)
         });
         Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
     }
@@ -352,10 +412,8 @@ impl candle_core::CustomOp1 for Silu {
             conv::with_data(grad, "silu gradient", |g| {
                 let mut out = vec![0f32; x.len()];
                 conv::for_each_chunk(&mut out, CHUNK, |i, chunk| {
-                    let (x, g) = (&x[i * CHUNK..], &g[i * CHUNK..]);
-                    for ((d, &x), &g) in chunk.iter_mut().zip(x).zip(g) {
-                        *d = g * silu_derivative(x);
-                    }
+                    let n = chunk.len();
+                    silu_grad_slice(&x[i * CHUNK..][..n], &g[i * CHUNK..][..n], chunk)
                 });
                 Ok(out)
             })

@@ -372,3 +372,83 @@ fn fused_adam_matches_candle_adamw() {
     wrong.first[0].pop();
     assert!(fused.load_state(wrong).is_err());
 }
+
+/// The fused SiLU (its own op, and inside a conv over a product cut into several tiles)
+/// equals candle's `silu`, forward and backward, out to the inputs where e^−x saturates.
+#[test]
+fn fused_silu_matches_candle_silu() {
+    let mut values: Vec<f32> = vec![
+        -200.0, -100.0, -88.0, -87.0, -30.0, -5.0, -1e-3, 0.0, 1e-3, 0.7, 5.0, 30.0, 88.0, 100.0,
+    ];
+    values.extend(
+        random(&[4000], 61)
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .map(|v| 12.0 * v),
+    );
+    let n = values.len();
+    let x = Var::from_tensor(&Tensor::from_vec(values, n, &Device::Cpu).unwrap()).unwrap();
+    let r = random(&[n], 62);
+    let run = |f: &dyn Fn(&Tensor) -> Tensor| {
+        let y = f(x.as_tensor());
+        let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        (y, g.get(x.as_tensor()).unwrap().clone())
+    };
+    let (y, g) = run(&|x| dynadreamer_core::nn::silu(x).unwrap());
+    let (y_ref, g_ref) = run(&|x| x.silu().unwrap());
+    // Element by element, relative to each value (absolute below 1e-30, where x·e^x underflows).
+    let close = |a: &Tensor, b: &Tensor, tol: f32, what: &str| {
+        let (a, b) = (a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
+        for (i, (a, b)) in a.iter().zip(&b).enumerate() {
+            assert!(
+                (a - b).abs() <= tol * b.abs() + 1e-30,
+                "{what} at element {i}: {a} against candle's {b}"
+            );
+        }
+    };
+    close(&y, &y_ref, 1e-6, "silu");
+    // SiLU' crosses zero near x = −1.28, where both sides cancel: compare to the largest.
+    assert!(
+        rel_diff(&g, &g_ref) < 1e-6,
+        "silu gradient {}",
+        rel_diff(&g, &g_ref)
+    );
+
+    let c = Case {
+        input: [4, 16, 32, 32],
+        outputs: 32,
+        kernel: 4,
+        stride: 2,
+        pad: 1,
+    };
+    let x = Var::from_tensor(&random(&c.input, 63)).unwrap();
+    let w = Var::from_tensor(&(random(&[32, 16, 4, 4], 64) * 0.3).unwrap()).unwrap();
+    let b = Var::from_tensor(&random(&[32], 65)).unwrap();
+    let fused =
+        |x: &Tensor, w: &Tensor, b: &Tensor| conv::conv2d_post(x, w, b, 2, 1, conv::Post::Silu);
+    let (y, g) = grads(|x, w, b| fused(x, w, b).unwrap(), &x, &w, &b, 66);
+    let (y_ref, g_ref) = grads(
+        |x, w, b| candle_conv(x, w, b, &c).silu().unwrap(),
+        &x,
+        &w,
+        &b,
+        66,
+    );
+    assert_same("conv2d + SiLU", (&y, &g), (&y_ref, &g_ref));
+    let fused_t = |x: &Tensor, w: &Tensor, b: &Tensor| {
+        conv::conv_transpose2d_post(x, w, b, 2, 1, conv::Post::Silu)
+    };
+    let xt = Var::from_tensor(&random(&[4, 32, 16, 16], 67)).unwrap();
+    let wt = Var::from_tensor(&(random(&[32, 16, 4, 4], 68) * 0.3).unwrap()).unwrap();
+    let bt = Var::from_tensor(&random(&[16], 69)).unwrap();
+    let (y, g) = grads(|x, w, b| fused_t(x, w, b).unwrap(), &xt, &wt, &bt, 70);
+    let (y_ref, g_ref) = grads(
+        |x, w, b| candle_transpose(x, w, b, &c).silu().unwrap(),
+        &xt,
+        &wt,
+        &bt,
+        70,
+    );
+    assert_same("conv_transpose2d + SiLU", (&y, &g), (&y_ref, &g_ref));
+}
