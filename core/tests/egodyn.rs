@@ -377,8 +377,11 @@ fn losses_fall_on_a_small_fixed_dataset() {
         first.0, last.0, first.1, last.1
     );
     // Measured with the paper's weights (α_aux 1, α_param 0.1), seed 0, 300 updates:
-    // L_aux 8.29 → 1.11 (×0.13), L_param 1.65 → 1.23 (×0.75).
-    assert!(last.0 < 0.25 * first.0, "L_aux {} -> {}", first.0, last.0);
+    // L_aux 3.28 → 0.95 (×0.29), L_param 1.82 → 1.09 (×0.60). The starting L_aux depends on
+    // the data: the expert before commit "expert: brake only as hard as the stop line needs"
+    // stopped at junctions at the brake limit, and its larger accelerations started the same
+    // model at 8.29 (→ 1.10).
+    assert!(last.0 < 0.35 * first.0, "L_aux {} -> {}", first.0, last.0);
     assert!(last.1 < 0.85 * first.1, "L_param {} -> {}", first.1, last.1);
 }
 

@@ -9,10 +9,26 @@ use glam::DVec2;
 use super::chassis::Action;
 use super::env::DrivingEnv;
 use super::road::LaneId;
-use super::traffic::{admission_distance, approach_speed, idm_accel, Asker, Traffic};
+use super::traffic::{admission_distance, approach_speed, idm_accel, Asker, Traffic, MAX_BRAKE};
 
 /// Lateral acceleration the expert accepts in curves (m/s²), before the friction cap.
 pub const EXPERT_LATERAL_ACCEL: f64 = 3.0;
+
+/// How much earlier than the admission distance (m) the expert asks to enter a junction, so
+/// that a grant often comes before it has to slow down. It holds a grant that much longer.
+pub const EXPERT_EARLY_ASK: f64 = 10.0;
+
+/// Acceleration (m/s²) that brings speed `v` to rest `room` m ahead at a constant rate, for a
+/// stop line the expert has not been admitted past. IDM's stationary-obstacle term wants its
+/// 5 m jam gap plus a time gap and brakes at its limit when a refusal comes at the admission
+/// distance, which is where most refusals come; usually the grant follows within a second or
+/// two, so a vehicle that brakes only as hard as the line needs keeps most of its speed.
+pub fn stop_at(v: f64, room: f64) -> f64 {
+    if room <= 0.2 {
+        return -MAX_BRAKE;
+    }
+    -(v * v) / (2.0 * room)
+}
 
 /// State the expert carries between steps.
 #[derive(Clone, Debug, Default)]
@@ -134,7 +150,9 @@ impl Expert {
             .and_then(|n| Some((n, assets.index.stop_point(map, lane, lane_s, *n)?)))
         {
             let to_end = stop - lane_s;
-            if self.granted != Some(next) && to_end < admission_distance(v) + 0.5 * own_length {
+            if self.granted != Some(next)
+                && to_end < admission_distance(v) + 0.5 * own_length + EXPERT_EARLY_ASK
+            {
                 let since = *self.waiting_since.get_or_insert(traffic.time);
                 if traffic.may_enter(
                     map,
@@ -151,11 +169,7 @@ impl Expert {
                     self.waiting_since = None;
                 } else {
                     waiting = Some((next, since));
-                    accel = accel.min(idm_accel(
-                        v,
-                        v0,
-                        Some((to_end - 0.5 * own_length - 0.5, 0.0)),
-                    ));
+                    accel = accel.min(stop_at(v, to_end - 0.5 * own_length - 0.5));
                 }
             }
         }
