@@ -16,7 +16,8 @@ const STEP_SECONDS = 0.1;
 const params = new URLSearchParams(location.search);
 const $ = (id) => document.getElementById(id);
 const ui = {
-  vehicle: $('vehicle'), scenario: $('scenario'), seed: $('seed'), play: $('play'), step: $('step'),
+  vehicle: $('vehicle'), scenario: $('scenario'), driver: $('driver'), seed: $('seed'),
+  play: $('play'), step: $('step'),
   restart: $('restart'), speed: $('speed'), overlay: $('overlay'), lookahead: $('lookahead'),
   loop: $('loop'), status: $('status'), bev: $('bev'), caption: $('bev-caption'),
 };
@@ -24,7 +25,7 @@ const ui = {
 window.__ready = false;
 window.__stats = {
   ticks: 0, ticks_per_sec: 0, imagined_frames: 0, theta_hat: [], theta_true: [], episodes: 0,
-  step: 0, end: null, decoders: 0, theta_rel_err_5s: null, errors: [],
+  step: 0, end: null, decoders: 0, theta_rel_err_5s: null, errors: [], driver: null,
 };
 
 function setStatus(text, error = false) {
@@ -288,7 +289,8 @@ function render(t, parts) {
   fillTable('ego-table', EGO.map(([name, unit], i) => [`${name} (${unit})`,
     t.egoPredicted.length ? t.egoPredicted[i].toFixed(3) : '–', t.ego[i].toFixed(3)]));
   fillTable('episode-table', [
-    ['vehicle', t.vehicle], ['scenario', ui.scenario.value], ['seed', String(episode.seed)],
+    ['vehicle', t.vehicle], ['scenario', ui.scenario.value], ['driver', window.__stats.driver],
+    ['seed', String(episode.seed)],
     ['step', `${t.step} (${time.toFixed(1)} s)`], ['return', episode.ret.toFixed(2)],
     ['action', `acc ${t.action[0].toFixed(2)}, steer ${t.action[1].toFixed(2)}`],
     ['outcome', t.end ?? 'driving'],
@@ -380,9 +382,11 @@ async function newEpisode() {
   window.__stats.end = null;
   await sim.call({
     type: 'reset', scenario: ui.scenario.value, vehicle: ui.vehicle.value, seed: episode.seed, horizon: HORIZON,
+    driver: ui.driver.value,
   }, 'reset');
+  window.__stats.driver = ui.driver.value;
   window.__stats.episodes += 1;
-  setStatus(`${ui.vehicle.value} on ${ui.scenario.value}, seed ${episode.seed}`);
+  setStatus(`${ui.vehicle.value} on ${ui.scenario.value}, seed ${episode.seed}, driven by the ${ui.driver.value}`);
 }
 
 function endOfEpisode() {
@@ -443,6 +447,9 @@ async function main() {
   }
   ui.vehicle.value = params.get('vehicle') ?? 'Microlino';
   ui.scenario.value = params.get('scenario') ?? 'urban';
+  // Weights without an actor can only be driven by the expert.
+  if (!w.actor) ui.driver.querySelector('option[value="agent"]').disabled = true;
+  ui.driver.value = params.get('driver') ?? (w.actor ? 'agent' : 'expert');
   ui.seed.value = params.get('seed') ?? '0';
   if (params.get('speed')) ui.speed.value = params.get('speed');
   contextCanvases = makeCanvases($('context'), CONTEXT_FRAMES);
@@ -455,6 +462,7 @@ async function main() {
   ui.restart.onclick = () => newEpisode();
   ui.vehicle.onchange = () => newEpisode();
   ui.scenario.onchange = () => newEpisode();
+  ui.driver.onchange = () => newEpisode();
   ui.seed.onchange = () => newEpisode();
   window.__ready = true;
   setStatus(`ready: ${w.card.wm.variant} trained ${w.card.env_steps} env steps on ${w.card.scenario}; ${ui.vehicle.value} is ${first.includes(ui.vehicle.value) ? 'zero-shot' : 'in the training pool'}`);

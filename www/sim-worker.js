@@ -16,7 +16,8 @@ const handlers = {
     demo.setDecodeInline(inline);
     reply({ type: 'ready', vehicles: vehicleNames(), frameSize: demo.frameSize() });
   },
-  reset({ scenario, vehicle, seed, horizon }) {
+  reset({ scenario, vehicle, seed, horizon, driver }) {
+    demo.setDriver(driver);
     demo.reset(scenario, vehicle, seed, horizon);
     reply({ type: 'reset' });
   },

@@ -240,6 +240,52 @@ impl TickTiming {
     }
 }
 
+/// Who drives a demo episode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DriverChoice {
+    /// The trained actor, from the world model's state (what the paper evaluates).
+    Agent,
+    /// The privileged expert of `sim::expert` (route, traffic and its own limits).
+    Expert,
+}
+
+impl DriverChoice {
+    pub fn parse(name: &str) -> Result<Self> {
+        match name {
+            "agent" => Ok(Self::Agent),
+            "expert" => Ok(Self::Expert),
+            other => fail(format!("driver `{other}` (choose agent or expert)")),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Agent => "agent",
+            Self::Expert => "expert",
+        }
+    }
+
+    /// Whether weights with (or without) an actor can drive this way.
+    pub fn check(self, has_actor: bool) -> Result<()> {
+        if self == Self::Agent && !has_actor {
+            return fail(
+                "driver `agent`: these weights have no actor; only the expert can drive".into(),
+            );
+        }
+        Ok(())
+    }
+
+    /// The agent when there are actor weights, else the expert.
+    pub fn default_for(has_actor: bool) -> Self {
+        if has_actor {
+            Self::Agent
+        } else {
+            Self::Expert
+        }
+    }
+}
+
 /// A demo episode.
 pub struct Session {
     models: Models,
@@ -254,6 +300,9 @@ pub struct Session {
     /// a `FrameDecoder`, e.g. in other web workers, so decoding runs beside the next tick).
     pub decode_inline: bool,
     ended: bool,
+    /// Who chooses a_t: the actor, or the privileged expert (the world model and the identifier
+    /// still run on every step, and imagination then holds the expert's last action).
+    driver_choice: DriverChoice,
     /// Milliseconds since some origin; core has no clock of its own (wasm has none).
     clock: Option<Box<dyn Fn() -> f64>>,
 }
@@ -281,6 +330,7 @@ impl Session {
             .reset(seed, &options)
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let driver = Driver::new(models.card.wm.width, &Device::Cpu)?;
+        let models_actor = models.actor.is_some();
         Ok(Self {
             models,
             env,
@@ -292,8 +342,20 @@ impl Session {
             horizon,
             decode_inline: true,
             ended: false,
+            driver_choice: DriverChoice::default_for(models_actor),
             clock: None,
         })
+    }
+
+    /// Who drives from the next tick on; the agent needs actor weights.
+    pub fn set_driver(&mut self, choice: DriverChoice) -> Result<()> {
+        choice.check(self.models.actor.is_some())?;
+        self.driver_choice = choice;
+        Ok(())
+    }
+
+    pub fn driver(&self) -> DriverChoice {
+        self.driver_choice
     }
 
     /// Times each tick's phases with `clock` (milliseconds).
@@ -325,10 +387,16 @@ impl Session {
             mark = t;
         };
         let m = &self.models;
-        // Without actor weights the expert drives; the pilot still feeds the world model.
+        // When the expert drives, the pilot still feeds the world model and imagines, holding
+        // the expert's action (the actor's choices would not be what happens next).
+        let expert_drives = self.driver_choice == DriverChoice::Expert || m.actor.is_none();
         let pilot = Pilot {
             wm: &m.wm,
-            actor: m.actor.as_ref(),
+            actor: if expert_drives {
+                None
+            } else {
+                m.actor.as_ref()
+            },
             ego: m.ego.as_ref(),
         };
         let state = self.info.ego.to_array().map(|x| x as f32);
@@ -336,12 +404,11 @@ impl Session {
         lap(&mut timing.identify);
         let seen = pilot.encode(psi, &self.obs.bev, &mut self.rng)?;
         lap(&mut timing.encode);
-        let action = match &m.actor {
-            Some(_) => pilot.choose(&self.driver, &seen, false, &mut self.rng)?,
-            None => {
-                let a = self.expert.act(&mut self.env);
-                [a.acc() as f32, a.steer() as f32]
-            }
+        let action = if expert_drives {
+            let a = self.expert.act(&mut self.env);
+            [a.acc() as f32, a.steer() as f32]
+        } else {
+            pilot.choose(&self.driver, &seen, false, &mut self.rng)?
         };
         let ego_predicted = match (&m.ego, &seen.psi, self.driver.theta_hat) {
             (Some(ego), Some(psi), Some(theta)) => {

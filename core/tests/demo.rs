@@ -102,3 +102,50 @@ fn frame_decoder_matches_inline_decoding() {
     let err = decoder.decode(&[0.5; 7]).err().unwrap().to_string();
     assert!(err.contains("latents"), "{err}");
 }
+
+/// With the expert at the wheel, a session drives exactly the expert's episode (the same
+/// actions as the expert alone on the same seed and vehicle), while the identifier and the
+/// world model still run; the agent is refused when there is no actor.
+#[test]
+fn the_expert_can_drive_a_session() {
+    use dynadreamer_core::demo::DriverChoice;
+    use dynadreamer_core::sim::env::{
+        DrivingEnv, EnvConfig, ResetOptions, Scenario, VehicleChoice,
+    };
+    use dynadreamer_core::sim::expert::Expert;
+    let (card, wm, actor, ego) = exported();
+    let side = card.wm.tokenizer.image;
+    let models = Models::from_bytes(card.clone(), &wm, Some(&actor), Some(&ego)).unwrap();
+    let mut session = Session::new(models, "urban", "Fusorosa", 7, 2).unwrap();
+    assert_eq!(session.driver(), DriverChoice::Agent);
+    session.set_driver(DriverChoice::Expert).unwrap();
+    let mut env = DrivingEnv::new(EnvConfig::new(Scenario::Urban).with_bev_size(side)).unwrap();
+    let options = ResetOptions {
+        vehicle: VehicleChoice::parse("Fusorosa").unwrap(),
+        randomise: true,
+    };
+    env.reset(7, &options).unwrap();
+    let mut expert = Expert::new();
+    for step in 0..60 {
+        let t = session.tick().unwrap();
+        let a = expert.act(&mut env);
+        let alone = [a.acc() as f32, a.steer() as f32];
+        assert_eq!(t.action, alone, "step {step}");
+        assert_eq!(t.imagined.len(), 2);
+        assert!(t.theta_hat.is_some());
+        let s = env.step(alone.map(f64::from)).unwrap();
+        assert_eq!(t.end, s.info.end, "step {step}");
+        if t.end.is_some() {
+            break;
+        }
+    }
+    assert!(DriverChoice::parse("autopilot").is_err());
+    let no_actor = Models::from_bytes(card, &wm, None, Some(&ego)).unwrap();
+    let mut session = Session::new(no_actor, "urban", "Microlino", 1, 2).unwrap();
+    assert_eq!(session.driver(), DriverChoice::Expert);
+    let refused = session
+        .set_driver(DriverChoice::Agent)
+        .unwrap_err()
+        .to_string();
+    assert!(refused.contains("no actor"), "{refused}");
+}

@@ -3,7 +3,8 @@
 // blank, the imagined strip has 16 decoded frames, the θ̂ table shows numbers, and a reload takes
 // the weights from the cache. Prints the measured tick rate and θ̂'s error at 5 s, and saves a
 // screenshot.
-// Usage: node demo.test.mjs [--screenshot FILE] [--ticks N] [--decoders N]
+// Usage: node demo.test.mjs [--screenshot FILE] [--ticks N] [--decoders N] [--vehicle NAME]
+//        [--driver agent|expert]
 import assert from 'node:assert/strict';
 import { mkdirSync } from 'node:fs';
 import { dirname, resolve } from 'node:path';
@@ -17,10 +18,12 @@ const arg = (name, fallback) => {
 const screenshot = resolve(arg('screenshot', 'target/browser/demo.png'));
 const ticks = Number(arg('ticks', 100));
 const decoders = arg('decoders', null);
+const vehicle = arg('vehicle', 'Microlino');
+const driver = arg('driver', null);
 const executablePath = process.env.CHROMIUM ?? '/usr/bin/chromium';
 
 const server = await serve(0);
-const url = `http://127.0.0.1:${server.address().port}/?speed=max${decoders === null ? '' : `&decoders=${decoders}`}`;
+const url = `http://127.0.0.1:${server.address().port}/?speed=max${decoders === null ? '' : `&decoders=${decoders}`}${driver === null ? '' : `&driver=${driver}`}`;
 const browser = await chromium.launch({ executablePath, args: ['--no-sandbox'] });
 const problems = [];
 try {
@@ -35,8 +38,8 @@ try {
   await page.goto(url);
   await page.waitForFunction(() => window.__ready === true, null, { timeout: 180_000 });
   const loadSeconds = (Date.now() - t0) / 1000;
-  await page.selectOption('#vehicle', 'Microlino');
-  await page.waitForFunction(() => document.querySelector('#status').textContent.startsWith('Microlino'), null, { timeout: 60_000 });
+  await page.selectOption('#vehicle', vehicle);
+  await page.waitForFunction((v) => document.querySelector('#status').textContent.startsWith(v), vehicle, { timeout: 60_000 });
   const start = await page.evaluate(() => window.__stats.ticks);
   await page.click('#play');
   // The rate counts from the 10th tick, once workers and caches are warm.
@@ -73,7 +76,8 @@ try {
 
   assert.deepEqual(problems, [], 'no console errors, failed or outside requests');
   assert.ok(stats.ticks >= start + ticks, `${stats.ticks} ticks`);
-  assert.equal(stats.vehicle, 'Microlino');
+  assert.equal(stats.vehicle, vehicle);
+  if (driver !== null) assert.equal(stats.driver, driver);
   assert.ok(blank.bev > 30, `the BEV canvas is not blank (spread ${blank.bev})`);
   assert.equal(blank.imagined.length, 16, 'the imagined strip has 16 frames');
   assert.equal(stats.imagined_frames, 16);
@@ -85,7 +89,7 @@ try {
   }
   console.log(JSON.stringify({
     ticks_per_sec: Number(rate.toFixed(2)), page_ticks_per_sec: Number(stats.ticks_per_sec.toFixed(2)),
-    decoders: stats.decoders, load_seconds: loadSeconds, timing_ms: stats.timing,
+    vehicle, driver: stats.driver, decoders: stats.decoders, load_seconds: loadSeconds, timing_ms: stats.timing,
     theta_rel_err_5s: stats.theta_rel_err_5s, theta_mean_abs_rel_err_5s: stats.theta_mean_abs_rel_err_5s,
     screenshot,
   }, null, 1));

@@ -2,6 +2,7 @@
 //! `Result<_, JsError>`; a panic hook reports anything that slips through instead of aborting
 //! silently.
 
+use dynadreamer_core::demo::DriverChoice;
 use dynadreamer_core::sim::env::{self, Scenario};
 use dynadreamer_core::sim::{fleet, maneuver};
 use wasm_bindgen::prelude::*;
@@ -82,6 +83,8 @@ pub struct Demo {
     models: Option<dynadreamer_core::demo::Models>,
     session: Option<dynadreamer_core::demo::Session>,
     decode_inline: bool,
+    /// None: the default (the agent when there are actor weights).
+    driver: Option<DriverChoice>,
 }
 
 #[wasm_bindgen]
@@ -108,6 +111,7 @@ impl Demo {
             models: Some(models),
             session: None,
             decode_inline: true,
+            driver: None,
         })
     }
 
@@ -138,8 +142,37 @@ impl Demo {
         .map_err(js)?;
         session.set_clock(now);
         session.decode_inline = self.decode_inline;
-        self.session = Some(session);
+        // Kept before the driver is applied, so that an error cannot lose the models.
+        let session = self.session.insert(session);
+        match self.driver {
+            Some(driver) => session.set_driver(driver).map_err(js),
+            None => Ok(()),
+        }
+    }
+
+    /// Who drives from the next `reset` on: `agent` (the trained actor) or `expert` (the
+    /// privileged route follower; the world model and the identifier still run every step).
+    /// An unknown name, or `agent` without actor weights, is an error.
+    #[wasm_bindgen(js_name = setDriver)]
+    pub fn set_driver(&mut self, name: &str) -> Result<(), JsError> {
+        let choice = DriverChoice::parse(name).map_err(js)?;
+        choice.check(self.has_actor()).map_err(js)?;
+        self.driver = Some(choice);
         Ok(())
+    }
+
+    /// `agent` or `expert`: who drives the current episode (or the next one, before `reset`).
+    pub fn driver(&self) -> String {
+        let choice = match (&self.session, self.driver) {
+            (Some(session), _) => session.driver(),
+            (None, Some(choice)) => choice,
+            (None, None) => DriverChoice::default_for(self.has_actor()),
+        };
+        choice.name().into()
+    }
+
+    fn has_actor(&self) -> bool {
+        self.models().is_some_and(|m| m.actor.is_some())
     }
 
     fn models(&self) -> Option<&dynadreamer_core::demo::Models> {

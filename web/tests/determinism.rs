@@ -134,6 +134,21 @@ fn demo_runs_an_episode_and_rejects_bad_input() {
             demo.reset("urban", "Microlino", 2, 4).unwrap();
         }
     }
+    // Who drives: the agent by default, the expert on request; bad names and an agent without
+    // actor weights are errors, and the demo keeps working after them.
+    assert_eq!(demo.driver(), "agent");
+    assert!(demo.set_driver("autopilot").is_err());
+    demo.set_driver("expert").unwrap();
+    demo.reset("urban", "Fusorosa", 3, 4).unwrap();
+    assert_eq!(demo.driver(), "expert");
+    for _ in 0..10 {
+        assert_eq!(demo.step().unwrap().imagined_count(), 4);
+    }
+    let mut expert_only = Demo::new(&config, &wm, None, Some(ego.clone())).unwrap();
+    assert_eq!(expert_only.driver(), "expert");
+    assert!(expert_only.set_driver("agent").is_err());
+    expert_only.reset("highway", "Microlino", 1, 2).unwrap();
+    assert!(expert_only.step().is_ok());
     assert!(Demo::new(&config, &wm[..wm.len() / 3], Some(agent), Some(ego)).is_err());
 }
 
