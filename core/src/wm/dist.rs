@@ -82,8 +82,9 @@ pub fn two_hot_nll(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
 /// Mean of `x` over the entries where `mask` (same shape, 0 or 1) is 1; 0 where the mask is
 /// empty, so that a batch without a single valid entry adds nothing instead of NaN.
 pub fn masked_mean(x: &Tensor, mask: &Tensor) -> Result<Tensor> {
-    let count = mask.sum_all()?.to_scalar::<f32>()?;
-    (x * mask)?.sum_all()? / f64::from(count.max(1.0))
+    // The count stays a tensor: reading it back would stall a GPU on every loss term.
+    let count = mask.sum_all()?.maximum(1f32)?;
+    (x * mask)?.sum_all()?.div(&count)
 }
 
 /// Probabilities of a categorical latent with `groups` × `classes` logits (..., groups, classes),
