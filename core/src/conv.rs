@@ -689,9 +689,6 @@ fn channel_sums(data: &[f32], channels: usize, plane: usize) -> Vec<f32> {
     sums
 }
 
-/// Elements per parallel chunk of the fused SiLU.
-const SILU_CHUNK: usize = 1 << 14;
-
 /// SiLU after the bias, fused into the op: `apply` keeps the pre-activation for `grad`.
 #[derive(Default)]
 struct FusedSilu {
@@ -708,14 +705,10 @@ impl FusedSilu {
     }
 
     fn apply(&self, y: &mut Vec<f32>) {
-        if !self.enabled {
-            return;
+        if self.enabled {
+            let out = crate::nn::silu_all(y);
+            *lock(&self.pre) = Some(std::mem::replace(y, out));
         }
-        let mut out = vec![0f32; y.len()];
-        for_each_chunk(&mut out, SILU_CHUNK, |i, chunk| {
-            crate::nn::silu_slice(&y[i * SILU_CHUNK..][..chunk.len()], chunk)
-        });
-        *lock(&self.pre) = Some(std::mem::replace(y, out));
     }
 
     /// The gradient before the activation, from the gradient after it.
@@ -727,16 +720,7 @@ impl FusedSilu {
             Some(pre) => pre,
             None => return fail("conv: SiLU pre-activation missing (backward ran twice?)".into()),
         };
-        let mut out = vec![0f32; g.len()];
-        for_each_chunk(&mut out, SILU_CHUNK, |i, chunk| {
-            let n = chunk.len();
-            crate::nn::silu_grad_slice(
-                &pre[i * SILU_CHUNK..][..n],
-                &g[i * SILU_CHUNK..][..n],
-                chunk,
-            )
-        });
-        Ok(Some(out))
+        Ok(Some(crate::nn::silu_grad_all(&pre, g)))
     }
 }
 

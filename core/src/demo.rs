@@ -330,7 +330,7 @@ impl Session {
             .reset(seed, &options)
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let driver = Driver::new(models.card.wm.width, &Device::Cpu)?;
-        let models_actor = models.actor.is_some();
+        let has_actor = models.actor.is_some();
         Ok(Self {
             models,
             env,
@@ -342,7 +342,7 @@ impl Session {
             horizon,
             decode_inline: true,
             ended: false,
-            driver_choice: DriverChoice::default_for(models_actor),
+            driver_choice: DriverChoice::default_for(has_actor),
             clock: None,
         })
     }
@@ -389,7 +389,8 @@ impl Session {
         let m = &self.models;
         // When the expert drives, the pilot still feeds the world model and imagines, holding
         // the expert's action (the actor's choices would not be what happens next).
-        let expert_drives = self.driver_choice == DriverChoice::Expert || m.actor.is_none();
+        // (`set_driver` refuses the agent without actor weights.)
+        let expert_drives = self.driver_choice == DriverChoice::Expert;
         let pilot = Pilot {
             wm: &m.wm,
             actor: if expert_drives {

@@ -368,22 +368,33 @@ fn widest(body: impl FnOnce()) {
     body()
 }
 
-/// y = SiLU(x), element by element.
-pub(crate) fn silu_slice(x: &[f32], y: &mut [f32]) {
-    widest(|| {
-        for (y, &x) in y.iter_mut().zip(x) {
-            *y = silu_value(x);
-        }
-    })
+/// SiLU(x), element by element, in parallel chunks.
+pub(crate) fn silu_all(x: &[f32]) -> Vec<f32> {
+    let mut out = vec![0f32; x.len()];
+    conv::for_each_chunk(&mut out, CHUNK, |i, chunk| {
+        let x = &x[i * CHUNK..][..chunk.len()];
+        widest(|| {
+            for (y, &x) in chunk.iter_mut().zip(x) {
+                *y = silu_value(x);
+            }
+        })
+    });
+    out
 }
 
-/// d = g · SiLU'(x), element by element.
-pub(crate) fn silu_grad_slice(x: &[f32], g: &[f32], d: &mut [f32]) {
-    widest(|| {
-        for ((d, &x), &g) in d.iter_mut().zip(x).zip(g) {
-            *d = g * silu_derivative(x);
-        }
-    })
+/// g · SiLU'(x), element by element, in parallel chunks.
+pub(crate) fn silu_grad_all(x: &[f32], g: &[f32]) -> Vec<f32> {
+    let mut out = vec![0f32; x.len()];
+    conv::for_each_chunk(&mut out, CHUNK, |i, chunk| {
+        let n = chunk.len();
+        let (x, g) = (&x[i * CHUNK..][..n], &g[i * CHUNK..][..n]);
+        widest(|| {
+            for ((d, &x), &g) in chunk.iter_mut().zip(x).zip(g) {
+                *d = g * silu_derivative(x);
+            }
+        })
+    });
+    out
 }
 
 /// Elements per parallel chunk of an element-wise op.
@@ -400,23 +411,15 @@ impl candle_core::CustomOp1 for Silu {
         layout: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         let data = conv::cpu_slice(storage, layout, "silu input")?;
-        let mut out = vec![0f32; data.len()];
-        conv::for_each_chunk(&mut out, CHUNK, |i, chunk| {
-            silu_slice(&data[i * CHUNK..][..chunk.len()], chunk)
-        });
-        Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
+        Ok((
+            candle_core::CpuStorage::F32(silu_all(data)),
+            layout.shape().clone(),
+        ))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let dx = conv::with_data(arg, "silu input", |x| {
-            conv::with_data(grad, "silu gradient", |g| {
-                let mut out = vec![0f32; x.len()];
-                conv::for_each_chunk(&mut out, CHUNK, |i, chunk| {
-                    let n = chunk.len();
-                    silu_grad_slice(&x[i * CHUNK..][..n], &g[i * CHUNK..][..n], chunk)
-                });
-                Ok(out)
-            })
+            conv::with_data(grad, "silu gradient", |g| Ok(silu_grad_all(x, g)))
         })?;
         Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
     }
