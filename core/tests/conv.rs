@@ -422,33 +422,39 @@ fn fused_silu_matches_candle_silu() {
         stride: 2,
         pad: 1,
     };
-    let x = Var::from_tensor(&random(&c.input, 63)).unwrap();
-    let w = Var::from_tensor(&(random(&[32, 16, 4, 4], 64) * 0.3).unwrap()).unwrap();
-    let b = Var::from_tensor(&random(&[32], 65)).unwrap();
-    let fused =
-        |x: &Tensor, w: &Tensor, b: &Tensor| conv::conv2d_post(x, w, b, 2, 1, conv::Post::Silu);
-    let (y, g) = grads(|x, w, b| fused(x, w, b).unwrap(), &x, &w, &b, 66);
-    let (y_ref, g_ref) = grads(
-        |x, w, b| candle_conv(x, w, b, &c).silu().unwrap(),
-        &x,
-        &w,
-        &b,
-        66,
-    );
-    assert_same("conv2d + SiLU", (&y, &g), (&y_ref, &g_ref));
-    let fused_t = |x: &Tensor, w: &Tensor, b: &Tensor| {
-        conv::conv_transpose2d_post(x, w, b, 2, 1, conv::Post::Silu)
-    };
-    let xt = Var::from_tensor(&random(&[4, 32, 16, 16], 67)).unwrap();
-    let wt = Var::from_tensor(&(random(&[32, 16, 4, 4], 68) * 0.3).unwrap()).unwrap();
-    let bt = Var::from_tensor(&random(&[16], 69)).unwrap();
-    let (y, g) = grads(|x, w, b| fused_t(x, w, b).unwrap(), &xt, &wt, &bt, 70);
-    let (y_ref, g_ref) = grads(
-        |x, w, b| candle_transpose(x, w, b, &c).silu().unwrap(),
-        &xt,
-        &wt,
-        &bt,
-        70,
-    );
-    assert_same("conv_transpose2d + SiLU", (&y, &g), (&y_ref, &g_ref));
+    // A transposed conv of the same weight shape maps 32 channels at 16² back to 16 at 32².
+    for transposed in [false, true] {
+        let (input, outputs) = if transposed {
+            ([4, 32, 16, 16], 16)
+        } else {
+            (c.input, c.outputs)
+        };
+        let x = Var::from_tensor(&random(&input, 63)).unwrap();
+        let w = Var::from_tensor(&(random(&[32, 16, 4, 4], 64) * 0.3).unwrap()).unwrap();
+        let b = Var::from_tensor(&random(&[outputs], 65)).unwrap();
+        let fused = |x: &Tensor, w: &Tensor, b: &Tensor| {
+            let post = conv::Post::Silu;
+            if transposed {
+                conv::conv_transpose2d_post(x, w, b, 2, 1, post).unwrap()
+            } else {
+                conv::conv2d_post(x, w, b, 2, 1, post).unwrap()
+            }
+        };
+        let reference = |x: &Tensor, w: &Tensor, b: &Tensor| {
+            let y = if transposed {
+                candle_transpose(x, w, b, &c)
+            } else {
+                candle_conv(x, w, b, &c)
+            };
+            y.silu().unwrap()
+        };
+        let (y, g) = grads(fused, &x, &w, &b, 66);
+        let (y_ref, g_ref) = grads(reference, &x, &w, &b, 66);
+        let what = if transposed {
+            "conv_transpose2d + SiLU"
+        } else {
+            "conv2d + SiLU"
+        };
+        assert_same(what, (&y, &g), (&y_ref, &g_ref));
+    }
 }
