@@ -6,7 +6,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use dynadreamer_core::demo::{ModelCard, Models, Session, TickTiming};
+use dynadreamer_core::demo::{DriverChoice, ModelCard, Models, Session, TickTiming};
 use serde::Serialize;
 
 /// The networks of an export folder (`dynadreamer export`): config.json, wm, actor and egodyn
@@ -29,6 +29,7 @@ pub fn load_export(dir: &Path) -> Result<Models> {
 
 #[derive(Debug, Serialize)]
 pub struct DemoBench {
+    pub driver: DriverChoice,
     pub ticks: usize,
     pub horizon: usize,
     pub ticks_per_sec: f64,
@@ -41,15 +42,32 @@ pub struct DemoBench {
     pub episodes_at_5s: usize,
 }
 
-/// `ticks` ticks of `vehicle` on `scenario` (a new episode whenever one ends).
-pub fn bench_demo(
-    weights: &Path,
-    scenario: &str,
-    vehicle: &str,
-    horizon: usize,
-    ticks: usize,
-    seed: u64,
-) -> Result<DemoBench> {
+/// What `bench demo` runs.
+pub struct DemoRun<'a> {
+    pub scenario: &'a str,
+    pub vehicle: &'a str,
+    pub horizon: usize,
+    pub ticks: usize,
+    /// The first episode's seed; each further episode takes the next.
+    pub seed: u64,
+    /// None: the agent when the export has an actor.
+    pub driver: Option<DriverChoice>,
+    /// Ticks after which an episode is cut short (None: each runs to its end).
+    pub episode_ticks: Option<usize>,
+}
+
+/// `ticks` ticks of `vehicle` on `scenario` (a new episode whenever one ends or reaches
+/// `episode_ticks`).
+pub fn bench_demo(weights: &Path, run: DemoRun) -> Result<DemoBench> {
+    let DemoRun {
+        scenario,
+        vehicle,
+        horizon,
+        ticks,
+        seed,
+        driver,
+        episode_ticks,
+    } = run;
     let start = Instant::now();
     let clock = move || start.elapsed().as_secs_f64() * 1e3;
     let mut models = Some(load_export(weights)?);
@@ -57,6 +75,7 @@ pub fn bench_demo(
     let mut episodes = 0;
     let mut done = 0;
     let (mut err_5s, mut at_5s) = ([0.0f64; 7], 0usize);
+    let mut chosen = DriverChoice::Agent;
     let t0 = clock();
     while done < ticks {
         let mut session = Session::new(
@@ -67,10 +86,16 @@ pub fn bench_demo(
             horizon,
         )?;
         session.set_clock(clock);
+        if let Some(choice) = driver {
+            session.set_driver(choice)?;
+        }
+        chosen = session.driver();
         episodes += 1;
-        while done < ticks {
+        let mut this_episode = 0;
+        while done < ticks && episode_ticks.is_none_or(|cut| this_episode < cut) {
             let t = session.tick()?;
             done += 1;
+            this_episode += 1;
             sum.accumulate(t.timing);
             if let (50, Some(hat)) = (t.step, t.theta_hat) {
                 for (k, e) in err_5s.iter_mut().enumerate() {
@@ -87,6 +112,7 @@ pub fn bench_demo(
     let seconds = (clock() - t0) / 1e3;
     let n = ticks as f64;
     Ok(DemoBench {
+        driver: chosen,
         ticks,
         horizon,
         ticks_per_sec: n / seconds,

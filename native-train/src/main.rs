@@ -279,6 +279,13 @@ enum BenchCommand {
         ticks: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Who drives: agent (the default with actor weights) or expert.
+        #[arg(long)]
+        driver: Option<String>,
+        /// Start a new episode (next seed) after this many ticks of one, e.g. 50 to read θ̂ at
+        /// 5 s over many episodes.
+        #[arg(long)]
+        episode_ticks: Option<usize>,
         #[arg(long)]
         json: bool,
     },
@@ -520,19 +527,34 @@ fn main() -> Result<()> {
                     horizon,
                     ticks,
                     seed,
+                    driver,
+                    episode_ticks,
                     json,
                 },
         } => {
+            let driver = driver
+                .as_deref()
+                .map(dynadreamer_core::demo::DriverChoice::parse)
+                .transpose()?;
             let r = dynadreamer_train::demo_cmd::bench_demo(
-                &weights, &scenario, &vehicle, horizon, ticks, seed,
+                &weights,
+                dynadreamer_train::demo_cmd::DemoRun {
+                    scenario: &scenario,
+                    vehicle: &vehicle,
+                    horizon,
+                    ticks,
+                    seed,
+                    driver,
+                    episode_ticks,
+                },
             )?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
                 let m = &r.mean;
                 println!(
-                    "demo, {vehicle} on {scenario}, {} imagined frames: {:.1} ticks/s over {} ticks ({} episodes)",
-                    r.horizon, r.ticks_per_sec, r.ticks, r.episodes
+                    "demo, {vehicle} on {scenario} driven by the {}, {} imagined frames: {:.1} ticks/s over {} ticks ({} episodes)",
+                    r.driver.name(), r.horizon, r.ticks_per_sec, r.ticks, r.episodes
                 );
                 println!(
                     "  ms per tick: identify {:.2}, encode {:.2}, act {:.2}, imagine {:.2}, decode {:.2}, env {:.2} (total {:.2})",

@@ -95,3 +95,29 @@ fn train_offline_runs_on_logged_bev_episodes_with_psi_from_an_egodyn_run() {
     assert!(err.to_string().contains("--bev 64"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `dynadreamer bench demo` on the committed weights with the expert driving, cut into
+/// episodes of 6 ticks: the episodes, the driver and every θ̂ error are reported.
+#[test]
+fn bench_demo_cuts_episodes_and_names_its_driver() {
+    use dynadreamer_core::demo::DriverChoice;
+    use dynadreamer_train::demo_cmd::{bench_demo, DemoRun};
+    let weights = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../www/weights");
+    let run = |driver| DemoRun {
+        scenario: "urban",
+        vehicle: "Fusorosa",
+        horizon: 0,
+        ticks: 12,
+        seed: 3,
+        driver,
+        episode_ticks: Some(6),
+    };
+    let r = bench_demo(&weights, run(Some(DriverChoice::Expert))).unwrap();
+    assert_eq!(r.driver, DriverChoice::Expert);
+    assert_eq!((r.ticks, r.episodes), (12, 2));
+    // No episode reached 5 s (50 steps): no error is reported, not a made-up one.
+    assert_eq!(r.episodes_at_5s, 0);
+    assert!(r.theta_rel_err_5s.iter().all(|e| e.is_nan()));
+    let r = bench_demo(&weights, run(None)).unwrap();
+    assert_eq!(r.driver, DriverChoice::Agent, "the export has an actor");
+}
