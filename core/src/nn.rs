@@ -267,7 +267,7 @@ impl Mlp {
             h = layer.forward(&h)?;
             if i + 1 < self.layers.len() {
                 h = match self.activation {
-                    Activation::Tanh => h.tanh()?,
+                    Activation::Tanh => tanh(&h)?,
                     Activation::Silu => silu(&h)?,
                 };
             }
@@ -368,33 +368,44 @@ fn widest(body: impl FnOnce()) {
     body()
 }
 
-/// SiLU(x), element by element, in parallel chunks.
-pub(crate) fn silu_all(x: &[f32]) -> Vec<f32> {
+/// f(x) element by element, in parallel chunks; `f` is inlined into a loop compiled for the
+/// widest SIMD the CPU has.
+fn map_all(x: &[f32], f: impl Fn(f32) -> f32 + Copy + Sync) -> Vec<f32> {
     let mut out = vec![0f32; x.len()];
     conv::for_each_chunk(&mut out, CHUNK, |i, chunk| {
         let x = &x[i * CHUNK..][..chunk.len()];
         widest(|| {
             for (y, &x) in chunk.iter_mut().zip(x) {
-                *y = silu_value(x);
+                *y = f(x);
             }
         })
     });
     out
 }
 
-/// g · SiLU'(x), element by element, in parallel chunks.
-pub(crate) fn silu_grad_all(x: &[f32], g: &[f32]) -> Vec<f32> {
-    let mut out = vec![0f32; x.len()];
+/// f(a, b) element by element, as `map_all`.
+fn map2_all(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Copy + Sync) -> Vec<f32> {
+    let mut out = vec![0f32; a.len()];
     conv::for_each_chunk(&mut out, CHUNK, |i, chunk| {
         let n = chunk.len();
-        let (x, g) = (&x[i * CHUNK..][..n], &g[i * CHUNK..][..n]);
+        let (a, b) = (&a[i * CHUNK..][..n], &b[i * CHUNK..][..n]);
         widest(|| {
-            for ((d, &x), &g) in chunk.iter_mut().zip(x).zip(g) {
-                *d = g * silu_derivative(x);
+            for ((d, &a), &b) in chunk.iter_mut().zip(a).zip(b) {
+                *d = f(a, b);
             }
         })
     });
     out
+}
+
+/// SiLU(x), element by element.
+pub(crate) fn silu_all(x: &[f32]) -> Vec<f32> {
+    map_all(x, silu_value)
+}
+
+/// g · SiLU'(x), element by element.
+pub(crate) fn silu_grad_all(x: &[f32], g: &[f32]) -> Vec<f32> {
+    map2_all(x, g, |x, g| g * silu_derivative(x))
 }
 
 /// Elements per parallel chunk of an element-wise op.
@@ -425,9 +436,78 @@ impl candle_core::CustomOp1 for Silu {
     }
 }
 
-/// σ(x) = (1 + tanh(x/2)) / 2, composed so that it keeps its gradient.
+/// tanh(x) in f32, vectorisable: the odd Taylor series to x⁹ below |x| = 1/4 (truncation
+/// below 1e-8 relative), 1 − 2/(1 + e^{2|x|}) above, where the cancellation costs at most a
+/// factor of 3 on f32 rounding; the sign restored.
+#[inline(always)]
+fn tanh_value(x: f32) -> f32 {
+    let a = x.abs();
+    let a2 = a * a;
+    let series = a
+        * (1.0
+            + a2 * (-1.0 / 3.0 + a2 * (2.0 / 15.0 + a2 * (-17.0 / 315.0 + a2 * (62.0 / 2835.0)))));
+    let far = 1.0 - 2.0 / (1.0 + exp_f32(2.0 * a));
+    let t = if a < 0.25 { series } else { far };
+    t.copysign(x)
+}
+
+#[inline(always)]
+fn sigmoid_value(x: f32) -> f32 {
+    1.0 / (1.0 + exp_f32(-x))
+}
+
+/// An element-wise activation whose derivative is a function of its output, as one op: one
+/// vectorised pass forward, one backward (candle's `tanh` calls libm per element, and a sigmoid
+/// composed from it adds two more passes each way).
+#[derive(Clone, Copy)]
+enum ActivationOp {
+    Tanh,
+    Sigmoid,
+}
+
+impl candle_core::CustomOp1 for ActivationOp {
+    fn name(&self) -> &'static str {
+        match self {
+            Self::Tanh => "fused-tanh",
+            Self::Sigmoid => "fused-sigmoid",
+        }
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let x = conv::cpu_slice(storage, layout, self.name())?;
+        let y = match self {
+            Self::Tanh => map_all(x, tanh_value),
+            Self::Sigmoid => map_all(x, sigmoid_value),
+        };
+        Ok((candle_core::CpuStorage::F32(y), layout.shape().clone()))
+    }
+
+    /// dy/dx from the output y: 1 − y² and y(1 − y).
+    fn bwd(&self, arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let dx = conv::with_data(res, self.name(), |y| {
+            conv::with_data(grad, self.name(), |g| {
+                Ok(match self {
+                    Self::Tanh => map2_all(y, g, |y, g| g * (1.0 - y * y)),
+                    Self::Sigmoid => map2_all(y, g, |y, g| g * y * (1.0 - y)),
+                })
+            })
+        })?;
+        Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
+    }
+}
+
+/// tanh(x) as one fused op (f32, CPU).
+pub fn tanh(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(ActivationOp::Tanh)
+}
+
+/// σ(x) = 1 / (1 + e^−x) as one fused op (f32, CPU).
 pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
-    x.affine(0.5, 0.0)?.tanh()?.affine(0.5, 0.5)
+    x.contiguous()?.apply_op1(ActivationOp::Sigmoid)
 }
 
 /// atan(x) for any real x, with gradient: two half-angle reductions
@@ -481,7 +561,7 @@ impl Gru {
             let hh = self.w_hidden.forward(&h)?;
             let r = sigmoid(&(xi.narrow(1, 0, hs)? + hh.narrow(1, 0, hs)?)?)?;
             let z = sigmoid(&(xi.narrow(1, hs, hs)? + hh.narrow(1, hs, hs)?)?)?;
-            let n = (xi.narrow(1, 2 * hs, hs)? + (r * hh.narrow(1, 2 * hs, hs)?)?)?.tanh()?;
+            let n = tanh(&(xi.narrow(1, 2 * hs, hs)? + (r * hh.narrow(1, 2 * hs, hs)?)?)?)?;
             h = ((&n - (&z * &n)?)? + (z * h)?)?;
         }
         Ok(h)

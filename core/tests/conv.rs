@@ -458,3 +458,60 @@ fn fused_silu_matches_candle_silu() {
         assert_same(what, (&y, &g), (&y_ref, &g_ref));
     }
 }
+
+/// The fused tanh and sigmoid equal candle's `tanh` and the exact 1/(1 + e^−x), forward
+/// (element by element) and backward (tanh against candle's gradient, sigmoid against
+/// σ(1 − σ), which the composed reference cannot give where e^−x overflows), across the switch
+/// of tanh's two branches at |x| = 1/4.
+#[test]
+fn fused_tanh_and_sigmoid_match_candle() {
+    let mut values: Vec<f32> = vec![
+        -100.0, -20.0, -3.0, -0.2500001, -0.25, -0.2499999, -1e-3, -1e-7, 0.0, 1e-7, 1e-3,
+        0.2499999, 0.25, 0.2500001, 0.6, 3.0, 9.0, 20.0, 100.0,
+    ];
+    values.extend(
+        random(&[4000], 71)
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .map(|v| 6.0 * v),
+    );
+    let n = values.len();
+    let x = Var::from_tensor(&Tensor::from_vec(values, n, &Device::Cpu).unwrap()).unwrap();
+    let r = random(&[n], 72);
+    let run = |f: &dyn Fn(&Tensor) -> Tensor| {
+        let y = f(x.as_tensor());
+        let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        (y, g.get(x.as_tensor()).unwrap().clone())
+    };
+    let close = |name: &str, a: &Tensor, b: &Tensor| {
+        let (a, b) = (a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
+        for (i, (a, b)) in a.iter().zip(&b).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-6 * b.abs() + 1e-30,
+                "{name} at element {i}: {a} against {b}"
+            );
+        }
+    };
+    let (y, g) = run(&|x| dynadreamer_core::nn::tanh(x).unwrap());
+    let (y_ref, g_ref) = run(&|x| x.tanh().unwrap());
+    close("tanh", &y, &y_ref);
+    assert!(
+        rel_diff(&g, &g_ref) < 1e-6,
+        "tanh gradient {}",
+        rel_diff(&g, &g_ref)
+    );
+
+    let (y, g) = run(&|x| dynadreamer_core::nn::sigmoid(x).unwrap());
+    let y_ref = (x.neg().unwrap().exp().unwrap() + 1.0)
+        .unwrap()
+        .recip()
+        .unwrap();
+    close("sigmoid", &y, &y_ref);
+    let g_ref = (&r * (&y_ref * (1.0 - &y_ref).unwrap()).unwrap()).unwrap();
+    assert!(
+        rel_diff(&g, &g_ref) < 1e-6,
+        "sigmoid gradient {}",
+        rel_diff(&g, &g_ref)
+    );
+}

@@ -61,7 +61,7 @@ impl Actor {
     pub fn dist(&self, features: &Tensor) -> Result<ActionDist> {
         let out = self.mlp.forward(features)?;
         let a = self.actions;
-        let mean = out.narrow(D::Minus1, 0, a)?.tanh()?;
+        let mean = crate::nn::tanh(&out.narrow(D::Minus1, 0, a)?)?;
         let raw_std = (out.narrow(D::Minus1, a, a)? + 2.0)?;
         let std = sigmoid(&raw_std)?.affine(self.max_std - self.min_std, self.min_std)?;
         Ok(ActionDist { mean, std })

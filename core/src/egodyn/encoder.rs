@@ -97,7 +97,7 @@ impl Encoder {
             None => Tensor::cat(&[&normed, actions], D::Minus1)?,
         };
         let h = self.gru.last_state(&input)?;
-        self.to_context.forward(&h)?.tanh()
+        crate::nn::tanh(&self.to_context.forward(&h)?)
     }
 
     /// One encoding stage: φ from `theta`, then ψ and θ̂.
@@ -121,7 +121,7 @@ impl Encoder {
             return norm.theta_nom_tensor(psi.device())?.repeat((batch, 1));
         };
         let bound = Tensor::from_slice(&norm.theta_bound, (1, THETA_DIM), psi.device())?;
-        let log_offset = head.forward(psi)?.tanh()?.broadcast_mul(&bound)?;
+        let log_offset = crate::nn::tanh(&head.forward(psi)?)?.broadcast_mul(&bound)?;
         log_offset
             .exp()?
             .broadcast_mul(&norm.theta_nom_tensor(psi.device())?)
