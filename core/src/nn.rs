@@ -559,12 +559,123 @@ impl Gru {
         for t in 0..steps {
             let xi = projected.narrow(1, t, 1)?.squeeze(1)?;
             let hh = self.w_hidden.forward(&h)?;
-            let r = sigmoid(&(xi.narrow(1, 0, hs)? + hh.narrow(1, 0, hs)?)?)?;
-            let z = sigmoid(&(xi.narrow(1, hs, hs)? + hh.narrow(1, hs, hs)?)?)?;
-            let n = tanh(&(xi.narrow(1, 2 * hs, hs)? + (r * hh.narrow(1, 2 * hs, hs)?)?)?)?;
-            h = ((&n - (&z * &n)?)? + (z * h)?)?;
+            h = gru_cell(&xi, &hh, &h)?;
         }
         Ok(h)
+    }
+}
+
+/// One GRU step from its projections, as one op: with xi = W x + b and hh = U h + b_h, each
+/// (batch, 3·hidden) in gate order r, z, n,
+///   r = σ(xi_r + hh_r), z = σ(xi_z + hh_z), n = tanh(xi_n + r ⊙ hh_n), h' = (1 − z) ⊙ n + z ⊙ h.
+/// The composition takes ten element-wise tensor ops forward and more backward, per step.
+pub fn gru_cell(xi: &Tensor, hh: &Tensor, h: &Tensor) -> Result<Tensor> {
+    xi.contiguous()?
+        .apply_op3(&hh.contiguous()?, &h.contiguous()?, GruCell)
+}
+
+struct GruCell;
+
+/// The gates of one element: (r, z, n).
+#[inline(always)]
+fn gru_gates(xi: [f32; 3], hh: [f32; 3]) -> (f32, f32, f32) {
+    let r = sigmoid_value(xi[0] + hh[0]);
+    let z = sigmoid_value(xi[1] + hh[1]);
+    let n = tanh_value(xi[2] + r * hh[2]);
+    (r, z, n)
+}
+
+impl candle_core::CustomOp3 for GruCell {
+    fn name(&self) -> &'static str {
+        "fused-gru-cell"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &candle_core::CpuStorage,
+        xl: &candle_core::Layout,
+        hhs: &candle_core::CpuStorage,
+        hhl: &candle_core::Layout,
+        hs: &candle_core::CpuStorage,
+        hl: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let (xi, hh, h) = (
+            conv::cpu_slice(xs, xl, "gru input projection")?,
+            conv::cpu_slice(hhs, hhl, "gru hidden projection")?,
+            conv::cpu_slice(hs, hl, "gru state")?,
+        );
+        let (batch, hidden) = hl.shape().dims2()?;
+        if xl.dims() != [batch, 3 * hidden] || hhl.dims() != [batch, 3 * hidden] {
+            return Err(candle_core::Error::Msg(format!(
+                "gru cell: projections {:?} and {:?} do not match a ({batch}, {hidden}) state",
+                xl.dims(),
+                hhl.dims()
+            )));
+        }
+        let mut out = vec![0f32; batch * hidden];
+        for (b, row) in out.chunks_mut(hidden).enumerate() {
+            let (x, u, h) = (
+                &xi[3 * hidden * b..],
+                &hh[3 * hidden * b..],
+                &h[hidden * b..],
+            );
+            for (j, o) in row.iter_mut().enumerate() {
+                let at = |v: &[f32]| [v[j], v[hidden + j], v[2 * hidden + j]];
+                let (_, z, n) = gru_gates(at(x), at(u));
+                *o = (1.0 - z) * n + z * h[j];
+            }
+        }
+        Ok((candle_core::CpuStorage::F32(out), hl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        xi: &Tensor,
+        hh: &Tensor,
+        h: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (batch, hidden) = h.dims2()?;
+        let (xi_v, hh_v, h_v, g_v) = (
+            xi.flatten_all()?.to_vec1::<f32>()?,
+            hh.flatten_all()?.to_vec1::<f32>()?,
+            h.flatten_all()?.to_vec1::<f32>()?,
+            grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?,
+        );
+        let mut d_xi = vec![0f32; batch * 3 * hidden];
+        let mut d_hh = vec![0f32; batch * 3 * hidden];
+        let mut d_h = vec![0f32; batch * hidden];
+        for b in 0..batch {
+            let (x, u) = (&xi_v[3 * hidden * b..], &hh_v[3 * hidden * b..]);
+            let (dx, du) = (
+                &mut d_xi[3 * hidden * b..][..3 * hidden],
+                &mut d_hh[3 * hidden * b..][..3 * hidden],
+            );
+            for j in 0..hidden {
+                let at = |v: &[f32]| [v[j], v[hidden + j], v[2 * hidden + j]];
+                let (r, z, n) = gru_gates(at(x), at(u));
+                let g = g_v[hidden * b + j];
+                let state = h_v[hidden * b + j];
+                // Through n (tanh), z and r (sigmoids); hh_n meets r in a product.
+                let da = g * (1.0 - z) * (1.0 - n * n);
+                let dz = g * (state - n) * z * (1.0 - z);
+                let dr = da * u[2 * hidden + j] * r * (1.0 - r);
+                dx[j] = dr;
+                du[j] = dr;
+                dx[hidden + j] = dz;
+                du[hidden + j] = dz;
+                dx[2 * hidden + j] = da;
+                du[2 * hidden + j] = da * r;
+                d_h[hidden * b + j] = g * z;
+            }
+        }
+        let device = h.device();
+        Ok((
+            Some(Tensor::from_vec(d_xi, (batch, 3 * hidden), device)?),
+            Some(Tensor::from_vec(d_hh, (batch, 3 * hidden), device)?),
+            Some(Tensor::from_vec(d_h, (batch, hidden), device)?),
+        ))
     }
 }
 

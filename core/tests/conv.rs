@@ -1,5 +1,6 @@
 //! The gemm convolutions equal candle's built-in ops, forward and backward, and their
-//! gradients agree with central finite differences.
+//! gradients agree with central finite differences; the fused element-wise ops (SiLU, tanh,
+//! sigmoid, the GRU cell) equal their compositions from candle's ops.
 
 use candle_core::{Device, Tensor, Var};
 use dynadreamer_core::conv;
@@ -514,4 +515,52 @@ fn fused_tanh_and_sigmoid_match_candle() {
         "sigmoid gradient {}",
         rel_diff(&g, &g_ref)
     );
+}
+
+/// The fused GRU cell equals its composition from candle's ops, forward and in the gradients
+/// of all three inputs, with gate pre-activations out to ±12.
+#[test]
+fn fused_gru_cell_matches_its_composition() {
+    let (batch, hidden) = (5, 7);
+    let var = |shape: &[usize], seed, scale: f64| {
+        Var::from_tensor(&(random(shape, seed) * scale).unwrap()).unwrap()
+    };
+    let xi = var(&[batch, 3 * hidden], 81, 6.0);
+    let hh = var(&[batch, 3 * hidden], 82, 6.0);
+    let h = var(&[batch, hidden], 83, 1.0);
+    let composed = |xi: &Tensor, hh: &Tensor, h: &Tensor| {
+        let gate = |t: &Tensor, k: usize| t.narrow(1, k * hidden, hidden).unwrap();
+        let sigmoid = |t: Tensor| {
+            (t.neg().unwrap().exp().unwrap() + 1.0)
+                .unwrap()
+                .recip()
+                .unwrap()
+        };
+        let r = sigmoid((gate(xi, 0) + gate(hh, 0)).unwrap());
+        let z = sigmoid((gate(xi, 1) + gate(hh, 1)).unwrap());
+        let n = (gate(xi, 2) + (&r * gate(hh, 2)).unwrap())
+            .unwrap()
+            .tanh()
+            .unwrap();
+        (((1.0 - &z).unwrap() * &n).unwrap() + (&z * h).unwrap()).unwrap()
+    };
+    let (y, g) = grads(
+        |a, b, c| dynadreamer_core::nn::gru_cell(a, b, c).unwrap(),
+        &xi,
+        &hh,
+        &h,
+        84,
+    );
+    let (y_ref, g_ref) = grads(composed, &xi, &hh, &h, 84);
+    assert!(
+        rel_diff(&y, &y_ref) < 1e-6,
+        "forward {}",
+        rel_diff(&y, &y_ref)
+    );
+    for (name, (a, r)) in ["xi", "hh", "h"].iter().zip(g.iter().zip(&g_ref)) {
+        assert!(rel_diff(a, r) < 1e-5, "{name} gradient {}", rel_diff(a, r));
+    }
+    // Shapes that do not fit are an error, not a wrong answer.
+    let short = random(&[batch, 2 * hidden], 85);
+    assert!(dynadreamer_core::nn::gru_cell(&short, hh.as_tensor(), h.as_tensor()).is_err());
 }
