@@ -309,10 +309,8 @@ pub fn silu_with(x: &Tensor, kernels: Kernels) -> Result<Tensor> {
 /// SiLU x·σ(x) as one fused op: one pass forward and one pass backward, where candle's own
 /// `silu` runs nine tensor ops in its backward.
 pub fn silu(x: &Tensor) -> Result<Tensor> {
-    x.apply_op1(Silu)
+    x.contiguous()?.apply_op1(ActivationOp::Silu)
 }
-
-struct Silu;
 
 /// e^x in f32 without a libm call or a branch, so that element-wise loops over it vectorise:
 /// x = n·ln 2 + r with |r| ≤ ln 2 / 2 (Cody-Waite split of ln 2), e^r from its degree-6 Taylor
@@ -411,31 +409,6 @@ pub(crate) fn silu_grad_all(x: &[f32], g: &[f32]) -> Vec<f32> {
 /// Elements per parallel chunk of an element-wise op.
 const CHUNK: usize = 1 << 14;
 
-impl candle_core::CustomOp1 for Silu {
-    fn name(&self) -> &'static str {
-        "fused-silu"
-    }
-
-    fn cpu_fwd(
-        &self,
-        storage: &candle_core::CpuStorage,
-        layout: &candle_core::Layout,
-    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let data = conv::cpu_slice(storage, layout, "silu input")?;
-        Ok((
-            candle_core::CpuStorage::F32(silu_all(data)),
-            layout.shape().clone(),
-        ))
-    }
-
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let dx = conv::with_data(arg, "silu input", |x| {
-            conv::with_data(grad, "silu gradient", |g| Ok(silu_grad_all(x, g)))
-        })?;
-        Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
-    }
-}
-
 /// tanh(x) in f32, vectorisable: the odd Taylor series to x⁹ below |x| = 1/4 (truncation
 /// below 1e-8 relative), 1 − 2/(1 + e^{2|x|}) above, where the cancellation costs at most a
 /// factor of 3 on f32 rounding; the sign restored.
@@ -456,11 +429,12 @@ fn sigmoid_value(x: f32) -> f32 {
     1.0 / (1.0 + exp_f32(-x))
 }
 
-/// An element-wise activation whose derivative is a function of its output, as one op: one
-/// vectorised pass forward, one backward (candle's `tanh` calls libm per element, and a sigmoid
+/// An element-wise activation as one op: one vectorised pass forward, one backward (candle's
+/// `silu` runs nine tensor ops in its backward, its `tanh` calls libm per element, and a sigmoid
 /// composed from it adds two more passes each way).
 #[derive(Clone, Copy)]
 enum ActivationOp {
+    Silu,
     Tanh,
     Sigmoid,
 }
@@ -468,6 +442,7 @@ enum ActivationOp {
 impl candle_core::CustomOp1 for ActivationOp {
     fn name(&self) -> &'static str {
         match self {
+            Self::Silu => "fused-silu",
             Self::Tanh => "fused-tanh",
             Self::Sigmoid => "fused-sigmoid",
         }
@@ -480,19 +455,22 @@ impl candle_core::CustomOp1 for ActivationOp {
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         let x = conv::cpu_slice(storage, layout, self.name())?;
         let y = match self {
+            Self::Silu => silu_all(x),
             Self::Tanh => map_all(x, tanh_value),
             Self::Sigmoid => map_all(x, sigmoid_value),
         };
         Ok((candle_core::CpuStorage::F32(y), layout.shape().clone()))
     }
 
-    /// dy/dx from the output y: 1 − y² and y(1 − y).
+    /// dy/dx from the input for SiLU, from the output y for tanh (1 − y²) and σ (y(1 − y)).
     fn bwd(&self, arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let dx = conv::with_data(res, self.name(), |y| {
+        let from = if matches!(self, Self::Silu) { arg } else { res };
+        let dx = conv::with_data(from, self.name(), |v| {
             conv::with_data(grad, self.name(), |g| {
                 Ok(match self {
-                    Self::Tanh => map2_all(y, g, |y, g| g * (1.0 - y * y)),
-                    Self::Sigmoid => map2_all(y, g, |y, g| g * y * (1.0 - y)),
+                    Self::Silu => silu_grad_all(v, g),
+                    Self::Tanh => map2_all(v, g, |y, g| g * (1.0 - y * y)),
+                    Self::Sigmoid => map2_all(v, g, |y, g| g * y * (1.0 - y)),
                 })
             })
         })?;

@@ -374,41 +374,44 @@ fn fused_adam_matches_candle_adamw() {
     assert!(fused.load_state(wrong).is_err());
 }
 
+/// `edges`, then 4000 pseudo-random values in ±`scale`, as a variable; and a random cotangent.
+fn activation_inputs(edges: &[f32], scale: f64, seed: u64) -> (Var, Tensor) {
+    let spread = (random(&[4000], seed) * scale).unwrap();
+    let x = Tensor::cat(&[Tensor::new(edges, &Device::Cpu).unwrap(), spread], 0).unwrap();
+    let r = random(x.dims(), seed + 1);
+    (Var::from_tensor(&x).unwrap(), r)
+}
+
+/// y = f(x) and ∂Σ(y ⊙ r)/∂x.
+fn value_and_grad(f: &dyn Fn(&Tensor) -> Tensor, x: &Var, r: &Tensor) -> (Tensor, Tensor) {
+    let y = f(x.as_tensor());
+    let g = (&y * r).unwrap().sum_all().unwrap().backward().unwrap();
+    (y, g.get(x.as_tensor()).unwrap().clone())
+}
+
+/// Element by element within 1e-6 of each value (absolute below 1e-30, where values underflow).
+fn assert_close_each(name: &str, a: &Tensor, b: &Tensor) {
+    let (a, b) = (a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
+    for (i, (a, b)) in a.iter().zip(&b).enumerate() {
+        assert!(
+            (a - b).abs() <= 1e-6 * b.abs() + 1e-30,
+            "{name} at element {i}: {a} against {b}"
+        );
+    }
+}
+
 /// The fused SiLU (its own op, and inside a conv over a product cut into several tiles)
 /// equals candle's `silu`, forward and backward, out to the inputs where e^−x saturates.
 #[test]
 fn fused_silu_matches_candle_silu() {
-    let mut values: Vec<f32> = vec![
+    let edges = [
         -200.0, -100.0, -88.0, -87.0, -30.0, -5.0, -1e-3, 0.0, 1e-3, 0.7, 5.0, 30.0, 88.0, 100.0,
     ];
-    values.extend(
-        random(&[4000], 61)
-            .to_vec1::<f32>()
-            .unwrap()
-            .iter()
-            .map(|v| 12.0 * v),
-    );
-    let n = values.len();
-    let x = Var::from_tensor(&Tensor::from_vec(values, n, &Device::Cpu).unwrap()).unwrap();
-    let r = random(&[n], 62);
-    let run = |f: &dyn Fn(&Tensor) -> Tensor| {
-        let y = f(x.as_tensor());
-        let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        (y, g.get(x.as_tensor()).unwrap().clone())
-    };
+    let (x, r) = activation_inputs(&edges, 12.0, 61);
+    let run = |f: &dyn Fn(&Tensor) -> Tensor| value_and_grad(f, &x, &r);
     let (y, g) = run(&|x| dynadreamer_core::nn::silu(x).unwrap());
     let (y_ref, g_ref) = run(&|x| x.silu().unwrap());
-    // Element by element, relative to each value (absolute below 1e-30, where x·e^x underflows).
-    let close = |a: &Tensor, b: &Tensor, tol: f32, what: &str| {
-        let (a, b) = (a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
-        for (i, (a, b)) in a.iter().zip(&b).enumerate() {
-            assert!(
-                (a - b).abs() <= tol * b.abs() + 1e-30,
-                "{what} at element {i}: {a} against candle's {b}"
-            );
-        }
-    };
-    close(&y, &y_ref, 1e-6, "silu");
+    assert_close_each("silu", &y, &y_ref);
     // SiLU' crosses zero near x = −1.28, where both sides cancel: compare to the largest.
     assert!(
         rel_diff(&g, &g_ref) < 1e-6,
@@ -466,37 +469,15 @@ fn fused_silu_matches_candle_silu() {
 /// of tanh's two branches at |x| = 1/4.
 #[test]
 fn fused_tanh_and_sigmoid_match_candle() {
-    let mut values: Vec<f32> = vec![
+    let edges = [
         -100.0, -20.0, -3.0, -0.2500001, -0.25, -0.2499999, -1e-3, -1e-7, 0.0, 1e-7, 1e-3,
         0.2499999, 0.25, 0.2500001, 0.6, 3.0, 9.0, 20.0, 100.0,
     ];
-    values.extend(
-        random(&[4000], 71)
-            .to_vec1::<f32>()
-            .unwrap()
-            .iter()
-            .map(|v| 6.0 * v),
-    );
-    let n = values.len();
-    let x = Var::from_tensor(&Tensor::from_vec(values, n, &Device::Cpu).unwrap()).unwrap();
-    let r = random(&[n], 72);
-    let run = |f: &dyn Fn(&Tensor) -> Tensor| {
-        let y = f(x.as_tensor());
-        let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        (y, g.get(x.as_tensor()).unwrap().clone())
-    };
-    let close = |name: &str, a: &Tensor, b: &Tensor| {
-        let (a, b) = (a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
-        for (i, (a, b)) in a.iter().zip(&b).enumerate() {
-            assert!(
-                (a - b).abs() <= 1e-6 * b.abs() + 1e-30,
-                "{name} at element {i}: {a} against {b}"
-            );
-        }
-    };
+    let (x, r) = activation_inputs(&edges, 6.0, 71);
+    let run = |f: &dyn Fn(&Tensor) -> Tensor| value_and_grad(f, &x, &r);
     let (y, g) = run(&|x| dynadreamer_core::nn::tanh(x).unwrap());
     let (y_ref, g_ref) = run(&|x| x.tanh().unwrap());
-    close("tanh", &y, &y_ref);
+    assert_close_each("tanh", &y, &y_ref);
     assert!(
         rel_diff(&g, &g_ref) < 1e-6,
         "tanh gradient {}",
@@ -508,7 +489,7 @@ fn fused_tanh_and_sigmoid_match_candle() {
         .unwrap()
         .recip()
         .unwrap();
-    close("sigmoid", &y, &y_ref);
+    assert_close_each("sigmoid", &y, &y_ref);
     let g_ref = (&r * (&y_ref * (1.0 - &y_ref).unwrap()).unwrap()).unwrap();
     assert!(
         rel_diff(&g, &g_ref) < 1e-6,

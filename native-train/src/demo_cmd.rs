@@ -43,31 +43,41 @@ pub struct DemoBench {
 }
 
 /// What `bench demo` runs.
-pub struct DemoRun<'a> {
-    pub scenario: &'a str,
-    pub vehicle: &'a str,
+#[derive(clap::Args, Clone, Debug)]
+pub struct DemoRun {
+    #[arg(long, default_value = "urban")]
+    pub scenario: String,
+    #[arg(long, default_value = "Microlino")]
+    pub vehicle: String,
+    /// Imagined frames per tick.
+    #[arg(long, default_value_t = 16)]
     pub horizon: usize,
+    #[arg(long, default_value_t = 100)]
     pub ticks: usize,
     /// The first episode's seed; each further episode takes the next.
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// None: the agent when the export has an actor.
+    /// Who drives: agent (the default with actor weights) or expert.
+    #[arg(long, value_parser = |s: &str| DriverChoice::parse(s).map_err(|e| e.to_string()))]
     pub driver: Option<DriverChoice>,
-    /// Ticks after which an episode is cut short (None: each runs to its end).
+    /// Start a new episode (next seed) after this many ticks of one, e.g. 50 to read θ̂ at
+    /// 5 s over many episodes (default: each runs to its end).
+    #[arg(long)]
     pub episode_ticks: Option<usize>,
 }
 
 /// `ticks` ticks of `vehicle` on `scenario` (a new episode whenever one ends or reaches
 /// `episode_ticks`).
-pub fn bench_demo(weights: &Path, run: DemoRun) -> Result<DemoBench> {
+pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
     let DemoRun {
-        scenario,
-        vehicle,
+        ref scenario,
+        ref vehicle,
         horizon,
         ticks,
         seed,
         driver,
         episode_ticks,
-    } = run;
+    } = *run;
     let start = Instant::now();
     let clock = move || start.elapsed().as_secs_f64() * 1e3;
     let mut models = Some(load_export(weights)?);

@@ -268,24 +268,8 @@ enum BenchCommand {
         /// An export folder (`dynadreamer export`), e.g. www/weights.
         #[arg(long, default_value = "www/weights")]
         weights: std::path::PathBuf,
-        #[arg(long, default_value = "urban")]
-        scenario: String,
-        #[arg(long, default_value = "Microlino")]
-        vehicle: String,
-        /// Imagined frames per tick.
-        #[arg(long, default_value_t = 16)]
-        horizon: usize,
-        #[arg(long, default_value_t = 100)]
-        ticks: usize,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Who drives: agent (the default with actor weights) or expert.
-        #[arg(long)]
-        driver: Option<String>,
-        /// Start a new episode (next seed) after this many ticks of one, e.g. 50 to read θ̂ at
-        /// 5 s over many episodes.
-        #[arg(long)]
-        episode_ticks: Option<usize>,
+        #[command(flatten)]
+        run: dynadreamer_train::demo_cmd::DemoRun,
         #[arg(long)]
         json: bool,
     },
@@ -519,35 +503,10 @@ fn main() -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::Bench {
-            what:
-                BenchCommand::Demo {
-                    weights,
-                    scenario,
-                    vehicle,
-                    horizon,
-                    ticks,
-                    seed,
-                    driver,
-                    episode_ticks,
-                    json,
-                },
+            what: BenchCommand::Demo { weights, run, json },
         } => {
-            let driver = driver
-                .as_deref()
-                .map(dynadreamer_core::demo::DriverChoice::parse)
-                .transpose()?;
-            let r = dynadreamer_train::demo_cmd::bench_demo(
-                &weights,
-                dynadreamer_train::demo_cmd::DemoRun {
-                    scenario: &scenario,
-                    vehicle: &vehicle,
-                    horizon,
-                    ticks,
-                    seed,
-                    driver,
-                    episode_ticks,
-                },
-            )?;
+            let r = dynadreamer_train::demo_cmd::bench_demo(&weights, &run)?;
+            let (vehicle, scenario) = (&run.vehicle, &run.scenario);
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {

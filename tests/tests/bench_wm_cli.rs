@@ -104,20 +104,20 @@ fn bench_demo_cuts_episodes_and_names_its_driver() {
     use dynadreamer_train::demo_cmd::{bench_demo, DemoRun};
     let weights = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../www/weights");
     let run = |driver| DemoRun {
-        scenario: "urban",
-        vehicle: "Fusorosa",
+        scenario: "urban".into(),
+        vehicle: "Fusorosa".into(),
         horizon: 0,
         ticks: 12,
         seed: 3,
         driver,
         episode_ticks: Some(6),
     };
-    let r = bench_demo(&weights, run(Some(DriverChoice::Expert))).unwrap();
+    let r = bench_demo(&weights, &run(Some(DriverChoice::Expert))).unwrap();
     assert_eq!(r.driver, DriverChoice::Expert);
     assert_eq!((r.ticks, r.episodes), (12, 2));
     // No episode reached 5 s (50 steps): no error is reported, not a made-up one.
     assert_eq!(r.episodes_at_5s, 0);
     assert!(r.theta_rel_err_5s.iter().all(|e| e.is_nan()));
-    let r = bench_demo(&weights, run(None)).unwrap();
+    let r = bench_demo(&weights, &run(None)).unwrap();
     assert_eq!(r.driver, DriverChoice::Agent, "the export has an actor");
 }
