@@ -380,13 +380,14 @@ async function newEpisode() {
   window.__stats.theta_rel_err_5s = null;
   window.__stats.theta_mean_abs_rel_err_5s = null;
   window.__stats.end = null;
-  await sim.call({
+  const started = await sim.call({
     type: 'reset', scenario: ui.scenario.value, vehicle: ui.vehicle.value, seed: episode.seed, horizon: HORIZON,
     driver: ui.driver.value,
   }, 'reset');
-  window.__stats.driver = ui.driver.value;
+  // Who drives, as the session reports it.
+  window.__stats.driver = started.driver;
   window.__stats.episodes += 1;
-  setStatus(`${ui.vehicle.value} on ${ui.scenario.value}, seed ${episode.seed}, driven by the ${ui.driver.value}`);
+  setStatus(`${ui.vehicle.value} on ${ui.scenario.value}, seed ${episode.seed}, driven by the ${started.driver}`);
 }
 
 function endOfEpisode() {

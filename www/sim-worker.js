@@ -19,7 +19,7 @@ const handlers = {
   reset({ scenario, vehicle, seed, horizon, driver }) {
     demo.setDriver(driver);
     demo.reset(scenario, vehicle, seed, horizon);
-    reply({ type: 'reset' });
+    reply({ type: 'reset', driver: demo.driver() });
   },
   step({ id }) {
     const t = demo.step();

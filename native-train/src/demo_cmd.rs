@@ -81,11 +81,13 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
     let start = Instant::now();
     let clock = move || start.elapsed().as_secs_f64() * 1e3;
     let mut models = Some(load_export(weights)?);
+    let has_actor = models.as_ref().is_some_and(|m| m.actor.is_some());
+    let chosen = driver.unwrap_or(DriverChoice::default_for(has_actor));
+    chosen.check(has_actor)?;
     let mut sum = TickTiming::default();
     let mut episodes = 0;
     let mut done = 0;
     let (mut err_5s, mut at_5s) = ([0.0f64; 7], 0usize);
-    let mut chosen = DriverChoice::Agent;
     let t0 = clock();
     while done < ticks {
         let mut session = Session::new(
@@ -96,10 +98,7 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
             horizon,
         )?;
         session.set_clock(clock);
-        if let Some(choice) = driver {
-            session.set_driver(choice)?;
-        }
-        chosen = session.driver();
+        session.set_driver(chosen)?;
         episodes += 1;
         let mut this_episode = 0;
         while done < ticks && episode_ticks.is_none_or(|cut| this_episode < cut) {

@@ -83,8 +83,8 @@ pub struct Demo {
     models: Option<dynadreamer_core::demo::Models>,
     session: Option<dynadreamer_core::demo::Session>,
     decode_inline: bool,
-    /// None: the default (the agent when there are actor weights).
-    driver: Option<DriverChoice>,
+    /// Who drives the next episode (the agent when there are actor weights, until `setDriver`).
+    driver: DriverChoice,
 }
 
 #[wasm_bindgen]
@@ -107,11 +107,12 @@ impl Demo {
             egodyn.as_deref(),
         )
         .map_err(js)?;
+        let driver = DriverChoice::default_for(models.actor.is_some());
         Ok(Demo {
             models: Some(models),
             session: None,
             decode_inline: true,
-            driver: None,
+            driver,
         })
     }
 
@@ -143,11 +144,10 @@ impl Demo {
         session.set_clock(now);
         session.decode_inline = self.decode_inline;
         // Kept before the driver is applied, so that an error cannot lose the models.
-        let session = self.session.insert(session);
-        match self.driver {
-            Some(driver) => session.set_driver(driver).map_err(js),
-            None => Ok(()),
-        }
+        self.session
+            .insert(session)
+            .set_driver(self.driver)
+            .map_err(js)
     }
 
     /// Who drives from the next `reset` on: `agent` (the trained actor) or `expert` (the
@@ -157,18 +157,17 @@ impl Demo {
     pub fn set_driver(&mut self, name: &str) -> Result<(), JsError> {
         let choice = DriverChoice::parse(name).map_err(js)?;
         choice.check(self.has_actor()).map_err(js)?;
-        self.driver = Some(choice);
+        self.driver = choice;
         Ok(())
     }
 
     /// `agent` or `expert`: who drives the current episode (or the next one, before `reset`).
     pub fn driver(&self) -> String {
-        let choice = match (&self.session, self.driver) {
-            (Some(session), _) => session.driver(),
-            (None, Some(choice)) => choice,
-            (None, None) => DriverChoice::default_for(self.has_actor()),
-        };
-        choice.name().into()
+        self.session
+            .as_ref()
+            .map_or(self.driver, |s| s.driver())
+            .name()
+            .into()
     }
 
     fn has_actor(&self) -> bool {
