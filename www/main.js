@@ -8,6 +8,13 @@ const THETA = [
   ['m', 'kg', 0], ['I_z', 'kg·m²', 0], ['l_f', 'm', 2], ['l_r', 'm', 2],
   ['C_f', 'N/rad', 0], ['C_r', 'N/rad', 0], ['δ_max', 'rad', 3],
 ];
+// Theta::COMBINATION_NAMES of the core crate, from θ in THETA's order.
+const COMBINATIONS = [
+  ['C_f/m', 'm/s²/rad', ([m, , , , cf]) => cf / m],
+  ['C_r/m', 'm/s²/rad', ([m, , , , , cr]) => cr / m],
+  ['l_f·C_f/I_z', '1/s²/rad', ([m, iz, lf, , cf]) => lf * cf / iz],
+  ['l_r·C_r/I_z', '1/s²/rad', ([m, iz, , lr, , cr]) => lr * cr / iz],
+];
 const EGO = [['v_x', 'm/s'], ['v_y', 'm/s'], ['a_x', 'm/s²'], ['a_y', 'm/s²'], ['ω', 'rad/s'], ['ω̇', 'rad/s²']];
 const REWARD_TERMS = ['speed', 'lateral', 'heading', 'waypoint', 'stability', 'collision', 'destination'];
 const PHASES = ['identify', 'encode', 'act', 'imagine', 'decode', 'env'];
@@ -278,6 +285,8 @@ function render(t, parts) {
   if (t.step === Math.round(5 / STEP_SECONDS) && rel.length) {
     s.theta_rel_err_5s = Object.fromEntries(THETA.map(([n], i) => [n, rel[i]]));
     s.theta_mean_abs_rel_err_5s = rel.reduce((a, r) => a + Math.abs(r), 0) / rel.length;
+    s.combination_rel_err_5s = Object.fromEntries(COMBINATIONS.map(([n, , of]) =>
+      [n, (of(t.thetaHat) - of(t.thetaTrue)) / of(t.thetaTrue)]));
   }
 
   fillTable('theta-table', THETA.map(([name, unit, digits], i) => {
@@ -285,6 +294,14 @@ function render(t, parts) {
     return [`${name} (${unit})`, t.thetaHat.length ? t.thetaHat[i].toFixed(digits) : '–',
       t.thetaTrue[i].toFixed(digits),
       { text: t.thetaHat.length ? `${(100 * err).toFixed(1)} %` : '–', cls: Math.abs(err) <= 0.2 ? 'good' : 'bad' }];
+  }));
+  fillTable('combination-table', COMBINATIONS.map(([name, unit, of]) => {
+    const truth = of(t.thetaTrue);
+    if (!t.thetaHat.length) return [`${name} (${unit})`, '–', truth.toFixed(1), '–'];
+    const hat = of(t.thetaHat);
+    const err = (hat - truth) / truth;
+    return [`${name} (${unit})`, hat.toFixed(1), truth.toFixed(1),
+      { text: `${(100 * err).toFixed(1)} %`, cls: Math.abs(err) <= 0.2 ? 'good' : 'bad' }];
   }));
   fillTable('ego-table', EGO.map(([name, unit], i) => [`${name} (${unit})`,
     t.egoPredicted.length ? t.egoPredicted[i].toFixed(3) : '–', t.ego[i].toFixed(3)]));
@@ -379,6 +396,7 @@ async function newEpisode() {
   makePlots();
   window.__stats.theta_rel_err_5s = null;
   window.__stats.theta_mean_abs_rel_err_5s = null;
+  window.__stats.combination_rel_err_5s = null;
   window.__stats.end = null;
   const started = await sim.call({
     type: 'reset', scenario: ui.scenario.value, vehicle: ui.vehicle.value, seed: episode.seed, horizon: HORIZON,

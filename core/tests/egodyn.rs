@@ -12,7 +12,7 @@ use dynadreamer_core::egodyn::{
 };
 use dynadreamer_core::sim::chassis::{Action, Chassis};
 use dynadreamer_core::sim::env::VehicleChoice;
-use dynadreamer_core::sim::fleet::{self, VehicleInstance};
+use dynadreamer_core::sim::fleet::{self, Theta, VehicleInstance};
 
 const SCALE: [f32; STATE_DIM] = [5.0, 0.3, 1.0, 1.5, 0.15, 0.5];
 
@@ -57,6 +57,43 @@ fn zero_initialised_tire_is_linear_and_predictor_is_the_ode_step() {
             .unwrap(),
     );
     assert_eq!(predicted, ode);
+}
+
+/// Why m, Iz, Cf and Cr are identified only through their combinations (the paper's
+/// "dynamically equivalent combinations"): with the linear tire, scaling all four by the same
+/// factor leaves every predicted state unchanged, while changing one of the
+/// `Theta::COMBINATION_NAMES` does not.
+#[test]
+fn ode_reads_m_iz_cf_cr_only_through_their_combinations() {
+    let m = model(Variant::Full);
+    let state = row(&[9.0, 0.2, 0.4, 1.5, 0.12, 0.3]);
+    let action = row(&[0.4, 0.35]);
+    let base = theta_of("Model3");
+    let step = |theta: [f32; THETA_DIM]| {
+        values(
+            &m.predictor
+                .physics(&state, &action, &row(&theta), &m.config)
+                .unwrap(),
+        )
+    };
+    let reference = step(base);
+    let mut scaled = base;
+    for k in [0, 1, 4, 5] {
+        scaled[k] *= 1.8;
+    }
+    let (c_scaled, c_base) = (Theta::combinations(&scaled), Theta::combinations(&base));
+    for k in 0..4 {
+        let rel = ((c_scaled[k] - c_base[k]) / c_base[k]).abs();
+        assert!(rel < 1e-6, "{} moved by {rel}", Theta::COMBINATION_NAMES[k]);
+    }
+    for (a, b) in step(scaled).iter().zip(&reference) {
+        assert!((a - b).abs() <= 1e-5 * b.abs().max(1.0), "{a} vs {b}");
+    }
+    let mut heavier = base;
+    heavier[0] *= 1.8;
+    let moved = step(heavier);
+    let vy_change = (moved[1] - reference[1]).abs();
+    assert!(vy_change > 1e-3, "mass alone moves vy by only {vy_change}");
 }
 
 /// Steady state of the ODE under constant inputs (vx held by re-feeding the start speed).

@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use dynadreamer_core::demo::{DriverChoice, ModelCard, Models, Session, TickTiming};
+use dynadreamer_core::sim::fleet::Theta;
 use serde::Serialize;
 
 /// The networks of an export folder (`dynadreamer export`): config.json, wm, actor and egodyn
@@ -39,6 +40,9 @@ pub struct DemoBench {
     /// |θ̂ − θ*| / θ* per parameter 5 s (50 steps) into an episode, averaged over the episodes
     /// that lasted that long (how many: `episodes_at_5s`).
     pub theta_rel_err_5s: [f64; 7],
+    /// The same for the combinations the ODE identifies (`Theta::COMBINATION_NAMES`: Cf/m,
+    /// Cr/m, lf·Cf/Iz, lr·Cr/Iz), which the motion pins where m, Iz, Cf and Cr alone are not.
+    pub combination_rel_err_5s: [f64; 4],
     pub episodes_at_5s: usize,
 }
 
@@ -87,7 +91,7 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
     let mut sum = TickTiming::default();
     let mut episodes = 0;
     let mut done = 0;
-    let (mut err_5s, mut at_5s) = ([0.0f64; 7], 0usize);
+    let (mut err_5s, mut combination_err_5s, mut at_5s) = ([0.0f64; 7], [0.0f64; 4], 0usize);
     let t0 = clock();
     while done < ticks {
         let mut session = Session::new(
@@ -110,6 +114,13 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
                 for (k, e) in err_5s.iter_mut().enumerate() {
                     *e += ((hat[k] - t.theta_true[k]) / t.theta_true[k]).abs() as f64;
                 }
+                let (c_hat, c_true) = (
+                    Theta::combinations(&hat),
+                    Theta::combinations(&t.theta_true),
+                );
+                for (k, e) in combination_err_5s.iter_mut().enumerate() {
+                    *e += ((c_hat[k] - c_true[k]) / c_true[k]).abs();
+                }
                 at_5s += 1;
             }
             if t.end.is_some() {
@@ -128,6 +139,7 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
         mean: sum.scaled(1.0 / n),
         episodes,
         theta_rel_err_5s: err_5s.map(|e| e / at_5s as f64),
+        combination_rel_err_5s: combination_err_5s.map(|e| e / at_5s as f64),
         episodes_at_5s: at_5s,
     })
 }

@@ -250,6 +250,10 @@ pub struct IdMetrics {
     /// Mean over episodes of the per-window relative error, per parameter and averaged.
     pub rel_err_mean: f64,
     pub rel_err_per_param: std::collections::BTreeMap<String, f64>,
+    /// The same mean relative error for the ODE's identifiable combinations
+    /// ([`Theta::COMBINATION_NAMES`]): how well the motion itself is identified, apart from
+    /// the common scale of m, Iz, Cf and Cr that only the prior can supply.
+    pub rel_err_combinations: std::collections::BTreeMap<String, f64>,
     pub rel_err: f64,
     pub log_mse: f64,
     /// Standard deviation of the per-episode relative error across episodes.
@@ -314,6 +318,7 @@ pub fn id_metrics(model: &EgoDynamics, data: &Dataset) -> Result<IdMetrics> {
     let thetas = identify(model, data)?;
     let mut per_episode = Vec::new();
     let mut per_param = [0.0f64; THETA_DIM];
+    let mut per_combination = [0.0f64; 4];
     let mut log_mse = Vec::new();
     let mut windows = 0;
     let mut counted = 0;
@@ -337,6 +342,11 @@ pub fn id_metrics(model: &EgoDynamics, data: &Dataset) -> Result<IdMetrics> {
                 ep_param[k] += r[k] / est.len() as f64;
             }
             ep_log += metrics::log_mse(t, &ep.theta) / est.len() as f64;
+            let (c_hat, c_true) = (Theta::combinations(t), Theta::combinations(&ep.theta));
+            for k in 0..4 {
+                per_combination[k] +=
+                    (c_hat[k] - c_true[k]).abs() / c_true[k].abs() / est.len() as f64;
+            }
         }
         for k in 0..THETA_DIM {
             per_param[k] += ep_param[k];
@@ -353,6 +363,11 @@ pub fn id_metrics(model: &EgoDynamics, data: &Dataset) -> Result<IdMetrics> {
         rel_err_per_param: Theta::NAMES
             .iter()
             .zip(per_param)
+            .map(|(name, v)| (name.to_string(), v / n))
+            .collect(),
+        rel_err_combinations: Theta::COMBINATION_NAMES
+            .iter()
+            .zip(per_combination)
             .map(|(name, v)| (name.to_string(), v / n))
             .collect(),
         rel_err: rel,
@@ -499,6 +514,10 @@ pub fn format_eval(r: &EvalReport) -> String {
             m.episodes, m.rel_err, m.log_mse, m.consistency
         ));
         for (p, v) in &m.rel_err_per_param {
+            s.push_str(&format!(" {p} {v:.3}"));
+        }
+        s.push_str("\n  identifiable combinations:");
+        for (p, v) in &m.rel_err_combinations {
             s.push_str(&format!(" {p} {v:.3}"));
         }
         s.push('\n');

@@ -519,16 +519,23 @@ fn main() -> Result<()> {
                     "  ms per tick: identify {:.2}, encode {:.2}, act {:.2}, imagine {:.2}, decode {:.2}, env {:.2} (total {:.2})",
                     m.identify, m.encode, m.act, m.imagine, m.decode, m.env, m.total()
                 );
-                let names = dynadreamer_core::sim::fleet::Theta::NAMES;
-                let errors: Vec<String> = names
-                    .iter()
-                    .zip(r.theta_rel_err_5s)
-                    .map(|(n, e)| format!("{n} {:.0}%", 100.0 * e))
-                    .collect();
+                let percentages = |names: &[&str], errors: &[f64]| {
+                    names
+                        .iter()
+                        .zip(errors)
+                        .map(|(n, e)| format!("{n} {:.0}%", 100.0 * e))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                };
+                use dynadreamer_core::sim::fleet::Theta;
                 println!(
                     "  |θ̂ − θ*|/θ* at 5 s over {} episodes that lasted 5 s: {}",
                     r.episodes_at_5s,
-                    errors.join(", ")
+                    percentages(&Theta::NAMES, &r.theta_rel_err_5s)
+                );
+                println!(
+                    "  identifiable combinations at 5 s: {}",
+                    percentages(&Theta::COMBINATION_NAMES, &r.combination_rel_err_5s)
                 );
             }
         }

@@ -1,6 +1,7 @@
 // The demo page in headless Chromium: serves www/ on 127.0.0.1, opens the page, selects the
 // Microlino, plays 100 ticks, and checks that nothing logged an error, the BEV canvas is not
-// blank, the imagined strip has 16 decoded frames, the θ̂ table shows numbers, and a reload takes
+// blank, the imagined strip has 16 decoded frames, the θ̂ table shows numbers (and the
+// combinations table their ratios), and a reload takes
 // the weights from the cache. Prints the measured tick rate and θ̂'s error at 5 s, and saves a
 // screenshot.
 // Usage: node demo.test.mjs [--screenshot FILE] [--ticks N] [--decoders N] [--vehicle NAME]
@@ -63,7 +64,9 @@ try {
       imagined: [...document.querySelectorAll('#imagined canvas')].map(spread),
     };
   });
-  const theta = await page.$$eval('#theta-table tbody tr', (rows) => rows.map((r) => [...r.cells].map((c) => c.textContent)));
+  // Both tables in one read, so that they show the same tick.
+  const [theta, combinations] = await page.evaluate(() => ['theta-table', 'combination-table'].map((id) =>
+    [...document.querySelectorAll(`#${id} tbody tr`)].map((r) => [...r.cells].map((c) => c.textContent))));
   mkdirSync(dirname(screenshot), { recursive: true });
   await page.screenshot({ path: screenshot, fullPage: true });
 
@@ -87,10 +90,19 @@ try {
     assert.ok(Number.isFinite(Number(hat)) && Number(hat) > 0, `θ̂ of ${name} is a number: ${hat}`);
     assert.ok(Number.isFinite(Number(truth)) && Number(truth) > 0, `θ* of ${name} is a number: ${truth}`);
   }
+  // The combinations shown are the ratios of the θ̂ and θ* rows above, not numbers of their own.
+  assert.equal(combinations.length, 4, 'four identifiable combinations');
+  const value = (rows, k, col) => Number(rows[k][col]);
+  for (const col of [1, 2]) {
+    const cfOverM = value(theta, 4, col) / value(theta, 0, col);
+    assert.ok(Math.abs(value(combinations, 0, col) - cfOverM) <= 0.051 + 0.01 * cfOverM,
+      `C_f/m column ${col}: ${combinations[0][col]} against ${cfOverM}`);
+  }
   console.log(JSON.stringify({
     ticks_per_sec: Number(rate.toFixed(2)), page_ticks_per_sec: Number(stats.ticks_per_sec.toFixed(2)),
     vehicle, driver: stats.driver, decoders: stats.decoders, load_seconds: loadSeconds, timing_ms: stats.timing,
     theta_rel_err_5s: stats.theta_rel_err_5s, theta_mean_abs_rel_err_5s: stats.theta_mean_abs_rel_err_5s,
+    combination_rel_err_5s: stats.combination_rel_err_5s,
     screenshot,
   }, null, 1));
   console.log(`browser test: ok, ${rate.toFixed(1)} ticks/s in headless Chromium with the 16-frame imagined strip`);

@@ -151,6 +151,18 @@ impl Theta {
         ]
     }
 
+    /// The combinations the single-track ODE's linear regime reads (Eq. `eq:bicycle-ode`):
+    /// v̇y ∝ (Cf·αf + Cr·αr)/m and ω̇ ∝ (lf·Cf·αf − lr·Cr·αr)/Iz. Scaling m, Iz, Cf and Cr
+    /// together leaves all four unchanged, so the motion pins these, not the four parameters
+    /// one by one (the paper's "dynamically equivalent combinations", Section V).
+    pub const COMBINATION_NAMES: [&'static str; 4] = ["cf/m", "cr/m", "lf*cf/iz", "lr*cr/iz"];
+
+    /// [`Self::COMBINATION_NAMES`] of a parameter array in the order of [`Self::NAMES`].
+    pub fn combinations<T: Into<f64> + Copy>(a: &[T; 7]) -> [f64; 4] {
+        let [m, iz, lf, lr, cf, cr, _] = a.map(Into::into);
+        [cf / m, cr / m, lf * cf / iz, lr * cr / iz]
+    }
+
     pub fn from_array(a: [f64; 7]) -> Self {
         Self {
             m: a[0],
