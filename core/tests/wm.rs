@@ -303,8 +303,18 @@ fn bev_batch(size: usize, count: usize) -> Tensor {
     let (obs, _) = env.reset(4, &ResetOptions::default()).unwrap();
     let mut frames = vec![obs.bev];
     while frames.len() < count {
-        frames.push(env.step([0.4, 0.05]).unwrap().obs.bev);
+        let step = env.step([0.4, 0.05]).unwrap();
+        frames.push(step.obs.bev);
+        if step.terminated || step.truncated {
+            frames.push(
+                env.reset(5 + frames.len() as u64, &ResetOptions::default())
+                    .unwrap()
+                    .0
+                    .bev,
+            );
+        }
     }
+    frames.truncate(count);
     let data: Vec<f32> = frames.concat().iter().map(|&b| b as f32 / 255.0).collect();
     Tensor::from_vec(data, (count, size, size, 3), &Device::Cpu)
         .unwrap()
@@ -465,6 +475,7 @@ fn imagination_rolls_out_with_the_ego_dynamics_update_and_is_deterministic() {
         let psi = ctx.psi.unsqueeze(1).unwrap().repeat((1, k, 1)).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut steps = 0;
+        let mut ego_actions_seen = Vec::new();
         let out = wm
             .imagine(
                 dynadreamer_core::wm::model::WarmUp {
@@ -477,12 +488,31 @@ fn imagination_rolls_out_with_the_ego_dynamics_update_and_is_deterministic() {
                 |h, _z| h.narrow(1, 0, 2).unwrap().tanh(),
                 |_psi, a, alive| {
                     steps += 1;
+                    ego_actions_seen.push(a.to_vec2::<f32>()?);
                     ctx = ego.imagine_step(&ctx, a, Some(alive))?;
                     Ok(ctx.psi.clone())
                 },
             )
             .unwrap();
         assert_eq!(steps, horizon);
+        // The first imagined step's ψ comes from the ego state the context's last action
+        // leads to; each later one from the imagined action before it.
+        assert_eq!(
+            ego_actions_seen[0],
+            actions
+                .narrow(1, k - 1, 1)
+                .unwrap()
+                .squeeze(1)
+                .unwrap()
+                .to_vec2::<f32>()
+                .unwrap()
+        );
+        for t in 1..horizon {
+            assert_eq!(
+                ego_actions_seen[t],
+                out.actions[t - 1].to_vec2::<f32>().unwrap()
+            );
+        }
         out
     };
     let a = run(1);

@@ -345,10 +345,15 @@ pub fn train(
 ) -> Result<TrainSummary> {
     let rc = &config.run;
     let scenario = Scenario::parse(&rc.scenario).map_err(anyhow::Error::msg)?;
-    if rc.imagination_context == 0 || rc.imagination_context > config.wm.seq_len {
+    if rc.imagination_context == 0
+        || rc.imagination_context + rc.imagination_horizon > config.wm.seq_len
+    {
         bail!(
-            "run.imagination_context {} must be between 1 and wm.seq_len {}",
+            "run.imagination_context {} + run.imagination_horizon {} must be at least 1 and at \
+             most wm.seq_len {}: an imagination may not run past the sequence length the world \
+             model is trained on",
             rc.imagination_context,
+            rc.imagination_horizon,
             config.wm.seq_len
         );
     }

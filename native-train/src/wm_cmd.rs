@@ -636,6 +636,14 @@ pub fn split_metrics(
     use dynadreamer_core::wm::dist::{categorical_kl, straight_through_sample, unimix_probs};
     let device = Device::Cpu;
     let horizon = *HORIZONS.last().unwrap_or(&16);
+    if K_CTX + horizon > wm.config.seq_len {
+        anyhow::bail!(
+            "the evaluation runs {K_CTX} context steps and {horizon} imagined ones, past the \
+             {} steps this world model was trained on (wm.seq_len); train with seq_len ≥ {}",
+            wm.config.seq_len,
+            K_CTX + horizon
+        );
+    }
     let config = WmConfig {
         seq_len: K_CTX + horizon,
         batch: 1,

@@ -186,6 +186,7 @@ impl Driver {
             cache: self.cache.clone(),
             hidden: self.hidden.clone(),
             psi: psi.as_ref().map(|p| p.squeeze(1)).transpose()?,
+            last_action: Tensor::from_slice(&self.previous_action, (1, 2), self.hidden.device())?,
         }))
     }
 

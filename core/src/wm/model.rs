@@ -58,7 +58,9 @@ pub struct WmConfig {
     pub layers: usize,
     pub width: usize,
     pub heads: usize,
-    /// Sequence length T of a training batch (and the longest context).
+    /// Sequence length T of a training batch: the longest run of tokens the model is trained
+    /// on, so an imagination's context plus horizon must fit in it (beyond it, RoPE meets
+    /// distances it never saw and learned absolute positions have untrained rows).
     pub seq_len: usize,
     pub batch: usize,
     /// |ψ|.
@@ -97,7 +99,8 @@ impl WmConfig {
         }
     }
 
-    /// 64 × 64 BEV and a smaller batch: about a second per update on this machine.
+    /// 64 × 64 BEV and a smaller batch: about a second per update on this machine. T = 24 is
+    /// the shortest that holds the paper's imagination, K_ctx = 8 real steps then H = 16.
     pub fn cpu() -> Self {
         Self {
             tokenizer: TokenizerConfig {
@@ -108,7 +111,7 @@ impl WmConfig {
             },
             width: 256,
             heads: 4,
-            seq_len: 16,
+            seq_len: 24,
             batch: 4,
             ..Self::paper()
         }
@@ -126,7 +129,8 @@ impl WmConfig {
             layers: 1,
             width: 32,
             heads: 2,
-            seq_len: 8,
+            // Long enough for the offline evaluation's 8 context steps and 16 imagined ones.
+            seq_len: 24,
             batch: 2,
             context: 8,
             reward_bins: 31,
@@ -441,12 +445,14 @@ pub struct Imagined {
 }
 
 /// Where an imagined rollout starts: the transformer's cache over a real context, h of its last
-/// token (B, width) and ψ of that token (B, |ψ|), for variants that read ψ.
+/// token (B, width), ψ of that token (B, |ψ|) for variants that read ψ, and that token's
+/// action (B, 2), which takes the ego state one step on before the first imagined token.
 #[derive(Clone)]
 pub struct RolloutStart {
     pub cache: KvCache,
     pub hidden: Tensor,
     pub psi: Option<Tensor>,
+    pub last_action: Tensor,
 }
 
 /// Whether a rollout predicts reward and continuation after each step (the actor-critic needs
@@ -507,6 +513,7 @@ impl WorldModel {
             psi: psi
                 .map(|p| p.narrow(1, k - 1, 1).and_then(|x| x.squeeze(1)))
                 .transpose()?,
+            last_action: actions.narrow(1, k - 1, 1)?.squeeze(1)?.detach(),
         })
     }
 
@@ -525,11 +532,15 @@ impl WorldModel {
             mut cache,
             hidden: mut h,
             psi: mut psi_t,
+            last_action,
         } = start;
         let c = &self.config.tokenizer;
         let b = h.dim(0)?;
         let device = h.device().clone();
         let mut alive = Tensor::ones(b, candle_core::DType::F32, &device)?;
+        // The token of step t carries ψ_t, made from the ego state that a_{t−1} led to: for the
+        // first imagined step the context's last action, then each imagined one.
+        let mut previous_action = last_action;
         let mut out = Imagined {
             hidden: Vec::new(),
             latents: Vec::new(),
@@ -541,6 +552,10 @@ impl WorldModel {
             final_latent: Tensor::zeros((b, c.latent()), candle_core::DType::F32, &device)?,
         };
         for _ in 0..horizon {
+            // ν_t = ν_{t−1} · 1[ĉ_t ≥ ½]; ψ is refreshed only for live samples.
+            if let Some(p) = &psi_t {
+                psi_t = Some(next_psi(p, &previous_action, &alive.unsqueeze(1)?)?.detach());
+            }
             let prior = self.prior(&h)?;
             let z = straight_through_sample(&prior, rng)?
                 .reshape((b, c.latent()))?
@@ -556,7 +571,6 @@ impl WorldModel {
                 .sequence(&token, token_psi.as_ref(), &mut cache)?
                 .squeeze(1)?
                 .detach();
-            // ν_{t+1} = ν_t · 1[ĉ_{t+1} ≥ ½]; ψ is refreshed only for live samples.
             let cont = match outcomes {
                 Outcomes::Predict => {
                     let (reward, cont) = self.reward_and_continue(&h)?;
@@ -566,9 +580,7 @@ impl WorldModel {
                 }
                 Outcomes::Skip => None,
             };
-            if let Some(p) = &psi_t {
-                psi_t = Some(next_psi(p, &action, &alive.unsqueeze(1)?)?.detach());
-            }
+            previous_action = action;
             if let Some(cont) = cont {
                 alive = alive.mul(&cont.ge(0.5)?.to_dtype(candle_core::DType::F32)?)?;
             }
