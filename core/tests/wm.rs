@@ -507,11 +507,8 @@ fn imagination_rolls_out_with_the_ego_dynamics_update_and_is_deterministic() {
                 .to_vec2::<f32>()
                 .unwrap()
         );
-        for t in 1..horizon {
-            assert_eq!(
-                ego_actions_seen[t],
-                out.actions[t - 1].to_vec2::<f32>().unwrap()
-            );
+        for (seen, action) in ego_actions_seen[1..].iter().zip(&out.actions) {
+            assert_eq!(*seen, action.to_vec2::<f32>().unwrap());
         }
         out
     };

@@ -976,11 +976,11 @@ mod tests {
         let t = config.seq_len;
         let d = dataset(
             config.tokenizer.image,
-            &[(5, EndEvent::OutOfLane), (20, EndEvent::Arrival)],
+            &[(5, EndEvent::OutOfLane), (30, EndEvent::Arrival)],
         );
         let sampler = SequenceSampler::new(&d, &config, None).unwrap();
         let batch = sampler
-            .batch(&[0, 5 + 20 - t], &config, &Device::Cpu)
+            .batch(&[0, 5 + 30 - t], &config, &Device::Cpu)
             .unwrap();
         let frames = batch.frame_mask.to_vec2::<f32>().unwrap();
         let transitions = batch.transition_mask.to_vec2::<f32>().unwrap();
