@@ -38,6 +38,10 @@ pub struct TrainConfig {
     pub agent: AgentConfig,
 }
 
+fn one() -> usize {
+    1
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunConfig {
@@ -54,6 +58,10 @@ pub struct RunConfig {
     /// Warm-up context K_ctx and horizon H of imagination.
     pub imagination_context: usize,
     pub imagination_horizon: usize,
+    /// Rollouts imagined from each start (≥ 1): each draws its own latents and actions, so the
+    /// actor and critic see that many times the imagined steps per world-model update.
+    #[serde(default = "one")]
+    pub imagination_repeats: usize,
     /// Updates between metric lines.
     pub log_every: usize,
     /// Env steps between checkpoints (written at the next episode boundary).
@@ -86,6 +94,7 @@ impl TrainConfig {
                 replay_capacity: 100_000,
                 imagination_context: 4,
                 imagination_horizon: 4,
+                imagination_repeats: 1,
                 log_every: 1,
                 checkpoint_every: 64,
             },
@@ -98,6 +107,7 @@ impl TrainConfig {
                 replay_capacity: 100_000,
                 imagination_context: 8,
                 imagination_horizon: 16,
+                imagination_repeats: 1,
                 log_every: 10,
                 checkpoint_every: 2_000,
             },
@@ -357,6 +367,9 @@ pub fn train(
             config.wm.seq_len
         );
     }
+    if rc.imagination_repeats == 0 {
+        bail!("run.imagination_repeats must be at least 1");
+    }
     std::fs::create_dir_all(out)?;
     std::fs::write(out.join("config.toml"), config.to_toml()?)?;
     let checkpoint = if resume {
@@ -562,7 +575,7 @@ pub fn train(
             // Imagination starts from every K_ctx window of the batch (its posterior samples,
             // so the encoder does not run again) whose last context step has a successor in
             // its episode: up to B·(T − K_ctx + 1) starts, none from a terminal observation or
-            // from the padding after one.
+            // from the padding after one; each start `imagination_repeats` times.
             let k_ctx = rc.imagination_context;
             let t_len = config.wm.seq_len;
             let has_successor = batch.transition_mask.to_vec2::<f32>()?;
@@ -570,6 +583,7 @@ pub fn train(
             let chosen: Vec<(usize, usize)> = (0..=t_len - k_ctx)
                 .flat_map(|o| (0..starts.len()).map(move |b| (o, b)))
                 .filter(|&(o, b)| has_successor[b][o + k_ctx - 1] > 0.5)
+                .flat_map(|start| std::iter::repeat_n(start, rc.imagination_repeats))
                 .collect();
             let windows = |x: &Tensor| -> Result<Tensor> {
                 let parts: Vec<Tensor> = chosen

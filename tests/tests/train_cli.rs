@@ -43,6 +43,20 @@ fn overrides_are_typed_and_unknown_keys_are_named() {
     // The saved config reads back to the same value; a stray key in a file is refused.
     let text = c.to_toml().unwrap();
     assert_eq!(TrainConfig::from_toml(&text).unwrap(), c);
+    // A config saved before `run.imagination_repeats` existed reads with one rollout per start.
+    let older: String = text
+        .lines()
+        .filter(|l| !l.starts_with("imagination_repeats"))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    assert_ne!(older, text);
+    assert_eq!(
+        TrainConfig::from_toml(&older)
+            .unwrap()
+            .run
+            .imagination_repeats,
+        1
+    );
     let stray = format!("{text}\n[extra]\nx = 1\n");
     assert!(TrainConfig::from_toml(&stray).is_err());
     assert!(TrainConfig::preset("huge").is_err());
@@ -52,7 +66,9 @@ fn overrides_are_typed_and_unknown_keys_are_named() {
 fn smoke_run_trains_all_three_modules_and_logs_them() {
     let dir = std::env::temp_dir().join(format!("dynadreamer-train-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let config = TrainConfig::preset("smoke").unwrap();
+    let mut config = TrainConfig::preset("smoke").unwrap();
+    // Two rollouts per imagination start, so the repeated starts run through the loop too.
+    config.run.imagination_repeats = 2;
     let summary = train(&config, &dir, false, |_, _| {}).unwrap();
     assert_eq!(summary.env_steps, config.run.env_steps);
     assert!(summary.updates >= 1, "{summary:?}");
