@@ -60,11 +60,11 @@ fn zero_initialised_tire_is_linear_and_predictor_is_the_ode_step() {
 }
 
 /// Why m, Iz, Cf and Cr are identified only through their combinations (the paper's
-/// "dynamically equivalent combinations"): with the linear tire, scaling all four by the same
-/// factor leaves every predicted state unchanged, while changing one of the
-/// `Theta::COMBINATION_NAMES` does not.
+/// "dynamically equivalent combinations"): with the linear tire (the zero-initialised
+/// correction), scaling all four by the same factor leaves every predicted state unchanged,
+/// while changing the mass alone, and with it the combinations, does not.
 #[test]
-fn ode_reads_m_iz_cf_cr_only_through_their_combinations() {
+fn with_the_linear_tire_the_ode_reads_m_iz_cf_cr_only_through_their_combinations() {
     let m = model(Variant::Full);
     let state = row(&[9.0, 0.2, 0.4, 1.5, 0.12, 0.3]);
     let action = row(&[0.4, 0.35]);

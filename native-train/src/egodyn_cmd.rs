@@ -252,7 +252,8 @@ pub struct IdMetrics {
     pub rel_err_per_param: std::collections::BTreeMap<String, f64>,
     /// The same mean relative error for the ODE's identifiable combinations
     /// ([`Theta::COMBINATION_NAMES`]): how well the motion itself is identified, apart from
-    /// the common scale of m, Iz, Cf and Cr that only the prior can supply.
+    /// the common scale of m, Iz, Cf and Cr, which in the ODE's linear regime only the prior
+    /// can supply.
     pub rel_err_combinations: std::collections::BTreeMap<String, f64>,
     pub rel_err: f64,
     pub log_mse: f64,

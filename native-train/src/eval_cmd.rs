@@ -318,8 +318,11 @@ fn evaluate_condition(
     m.continue_elsewhere = mean_or_unmeasured(&continue_elsewhere);
     m.reward_error = mean_or_unmeasured(&reward_error);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5e9);
-    let long_enough = data.episodes.iter().any(|e| e.len >= 24);
-    if long_enough {
+    let long_enough = data
+        .episodes
+        .iter()
+        .any(|e| e.len >= crate::wm_cmd::EVAL_STEPS);
+    if long_enough && run.wm.config.seq_len >= crate::wm_cmd::EVAL_STEPS {
         let wm_ego = run.ego.as_ref();
         let split =
             crate::wm_cmd::split_metrics(&run.wm, &data, wm_ego, episodes.clamp(1, 32), &mut rng)?;
@@ -358,6 +361,14 @@ pub fn eval_run(
     seed: u64,
 ) -> Result<EvalReport> {
     let run = load_run(run_dir)?;
+    if run.wm.config.seq_len < crate::wm_cmd::EVAL_STEPS {
+        eprintln!(
+            "warning: this run's world model was trained on {}-step sequences, shorter than the \
+             {}-step evaluation sequences: its BEV PSNR, MAE and KL are left unmeasured (NaN)",
+            run.wm.config.seq_len,
+            crate::wm_cmd::EVAL_STEPS
+        );
+    }
     let mut report = EvalReport {
         variant: format!("{:?}", run.config.wm.variant).to_lowercase(),
         scenario: run.config.run.scenario.clone(),

@@ -361,10 +361,12 @@ pub fn train(
         bail!(
             "run.imagination_context {} + run.imagination_horizon {} must be at least 1 and at \
              most wm.seq_len {}: an imagination may not run past the sequence length the world \
-             model is trained on",
+             model is trained on (a run saved with a shorter wm.seq_len resumes with \
+             --set wm.seq_len={})",
             rc.imagination_context,
             rc.imagination_horizon,
-            config.wm.seq_len
+            config.wm.seq_len,
+            rc.imagination_context + rc.imagination_horizon
         );
     }
     if rc.imagination_repeats == 0 {

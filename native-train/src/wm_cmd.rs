@@ -625,6 +625,9 @@ fn psnr(a: &Tensor, b: &Tensor) -> Result<f64> {
 
 const K_CTX: usize = 8;
 const HORIZONS: [usize; 4] = [1, 5, 10, 16];
+/// Steps of one evaluation sequence: K_ctx real ones, then the longest horizon imagined. A
+/// world model trained on shorter sequences cannot be evaluated on it.
+pub const EVAL_STEPS: usize = K_CTX + HORIZONS[HORIZONS.len() - 1];
 
 pub fn split_metrics(
     wm: &WorldModel,
@@ -635,13 +638,13 @@ pub fn split_metrics(
 ) -> Result<WmSplitMetrics> {
     use dynadreamer_core::wm::dist::{categorical_kl, straight_through_sample, unimix_probs};
     let device = Device::Cpu;
-    let horizon = *HORIZONS.last().unwrap_or(&16);
-    if K_CTX + horizon > wm.config.seq_len {
+    let horizon = EVAL_STEPS - K_CTX;
+    if EVAL_STEPS > wm.config.seq_len {
         anyhow::bail!(
             "the evaluation runs {K_CTX} context steps and {horizon} imagined ones, past the \
-             {} steps this world model was trained on (wm.seq_len); train with seq_len ≥ {}",
+             {} steps this world model was trained on (wm.seq_len); train with seq_len ≥ \
+             {EVAL_STEPS}",
             wm.config.seq_len,
-            K_CTX + horizon
         );
     }
     let config = WmConfig {

@@ -90,13 +90,18 @@ try {
     assert.ok(Number.isFinite(Number(hat)) && Number(hat) > 0, `θ̂ of ${name} is a number: ${hat}`);
     assert.ok(Number.isFinite(Number(truth)) && Number(truth) > 0, `θ* of ${name} is a number: ${truth}`);
   }
-  // The combinations shown are the ratios of the θ̂ and θ* rows above, not numbers of their own.
+  // The combinations shown are the ratios of the θ̂ and θ* rows above, not numbers of their own
+  // (rows of θ: m, I_z, l_f, l_r, C_f, C_r, δ_max; the θ table rounds l_f and l_r to 1 cm, hence the 3 % slack).
   assert.equal(combinations.length, 4, 'four identifiable combinations');
   const value = (rows, k, col) => Number(rows[k][col]);
+  const ratios = [(t) => t[4] / t[0], (t) => t[5] / t[0], (t) => t[2] * t[4] / t[1], (t) => t[3] * t[5] / t[1]];
   for (const col of [1, 2]) {
-    const cfOverM = value(theta, 4, col) / value(theta, 0, col);
-    assert.ok(Math.abs(value(combinations, 0, col) - cfOverM) <= 0.051 + 0.01 * cfOverM,
-      `C_f/m column ${col}: ${combinations[0][col]} against ${cfOverM}`);
+    const t = theta.map((_, k) => value(theta, k, col));
+    ratios.forEach((of, k) => {
+      const expected = of(t);
+      assert.ok(Math.abs(value(combinations, k, col) - expected) <= 0.051 + 0.03 * expected,
+        `${combinations[k][0]} column ${col}: ${combinations[k][col]} against ${expected}`);
+    });
   }
   console.log(JSON.stringify({
     ticks_per_sec: Number(rate.toFixed(2)), page_ticks_per_sec: Number(stats.ticks_per_sec.toFixed(2)),

@@ -153,8 +153,8 @@ impl Theta {
 
     /// The combinations the single-track ODE's linear regime reads (Eq. `eq:bicycle-ode`):
     /// v̇y ∝ (Cf·αf + Cr·αr)/m and ω̇ ∝ (lf·Cf·αf − lr·Cr·αr)/Iz. Scaling m, Iz, Cf and Cr
-    /// together leaves all four unchanged, so the motion pins these, not the four parameters
-    /// one by one (the paper's "dynamically equivalent combinations", Section V).
+    /// together leaves all four unchanged, so with linear tires the motion pins these, not the
+    /// four parameters one by one (the paper's "dynamically equivalent combinations").
     pub const COMBINATION_NAMES: [&'static str; 4] = ["cf/m", "cr/m", "lf*cf/iz", "lr*cr/iz"];
 
     /// [`Self::COMBINATION_NAMES`] of a parameter array in the order of [`Self::NAMES`].

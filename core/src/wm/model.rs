@@ -541,6 +541,9 @@ impl WorldModel {
         // The token of step t carries ψ_t, made from the ego state that a_{t−1} led to: for the
         // first imagined step the context's last action, then each imagined one.
         let mut previous_action = last_action;
+        // ν before the previous step's continuation: a sample's ψ is still refreshed for the
+        // step its predicted termination leads into, and held from then on.
+        let mut previous_alive = alive.clone();
         let mut out = Imagined {
             hidden: Vec::new(),
             latents: Vec::new(),
@@ -552,9 +555,9 @@ impl WorldModel {
             final_latent: Tensor::zeros((b, c.latent()), candle_core::DType::F32, &device)?,
         };
         for _ in 0..horizon {
-            // ν_t = ν_{t−1} · 1[ĉ_t ≥ ½]; ψ is refreshed only for live samples.
             if let Some(p) = &psi_t {
-                psi_t = Some(next_psi(p, &previous_action, &alive.unsqueeze(1)?)?.detach());
+                psi_t =
+                    Some(next_psi(p, &previous_action, &previous_alive.unsqueeze(1)?)?.detach());
             }
             let prior = self.prior(&h)?;
             let z = straight_through_sample(&prior, rng)?
@@ -581,6 +584,8 @@ impl WorldModel {
                 Outcomes::Skip => None,
             };
             previous_action = action;
+            previous_alive = alive.clone();
+            // ν_{t+1} = ν_t · 1[ĉ_{t+1} ≥ ½].
             if let Some(cont) = cont {
                 alive = alive.mul(&cont.ge(0.5)?.to_dtype(candle_core::DType::F32)?)?;
             }
