@@ -4,9 +4,12 @@
 //! log-space MSE (1/7 Σ_k (ln θ̂_k − ln θ*_k)²) and consistency (the standard deviation of the
 //! per-episode relative error across episodes).
 
-/// Per-parameter relative errors |θ̂ − θ*| / |θ*|.
-pub fn relative_errors<const N: usize>(estimate: &[f32; N], truth: &[f32; N]) -> [f64; N] {
-    std::array::from_fn(|k| ((estimate[k] - truth[k]) as f64).abs() / (truth[k] as f64).abs())
+/// Per-parameter relative errors |θ̂ − θ*| / |θ*| (the difference taken in the inputs' type).
+pub fn relative_errors<T, const N: usize>(estimate: &[T; N], truth: &[T; N]) -> [f64; N]
+where
+    T: Copy + std::ops::Sub<Output = T> + Into<f64>,
+{
+    std::array::from_fn(|k| (estimate[k] - truth[k]).into().abs() / truth[k].into().abs())
 }
 
 /// Mean relative error over the parameters.

@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use dynadreamer_core::demo::{DriverChoice, ModelCard, Models, Session, TickTiming};
+use dynadreamer_core::metrics::relative_errors;
 use dynadreamer_core::sim::fleet::Theta;
 use serde::Serialize;
 
@@ -111,15 +112,16 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
             this_episode += 1;
             sum.accumulate(t.timing);
             if let (50, Some(hat)) = (t.step, t.theta_hat) {
-                for (k, e) in err_5s.iter_mut().enumerate() {
-                    *e += ((hat[k] - t.theta_true[k]) / t.theta_true[k]).abs() as f64;
-                }
-                let (c_hat, c_true) = (
-                    Theta::combinations(&hat),
-                    Theta::combinations(&t.theta_true),
+                let theta_err = relative_errors(&hat, &t.theta_true);
+                let combination_err = relative_errors(
+                    &Theta::combinations(&hat),
+                    &Theta::combinations(&t.theta_true),
                 );
-                for (k, e) in combination_err_5s.iter_mut().enumerate() {
-                    *e += ((c_hat[k] - c_true[k]) / c_true[k]).abs();
+                for (e, r) in err_5s.iter_mut().zip(theta_err) {
+                    *e += r;
+                }
+                for (e, r) in combination_err_5s.iter_mut().zip(combination_err) {
+                    *e += r;
                 }
                 at_5s += 1;
             }

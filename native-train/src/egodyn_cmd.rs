@@ -343,10 +343,10 @@ pub fn id_metrics(model: &EgoDynamics, data: &Dataset) -> Result<IdMetrics> {
                 ep_param[k] += r[k] / est.len() as f64;
             }
             ep_log += metrics::log_mse(t, &ep.theta) / est.len() as f64;
-            let (c_hat, c_true) = (Theta::combinations(t), Theta::combinations(&ep.theta));
+            let r =
+                metrics::relative_errors(&Theta::combinations(t), &Theta::combinations(&ep.theta));
             for k in 0..4 {
-                per_combination[k] +=
-                    (c_hat[k] - c_true[k]).abs() / c_true[k].abs() / est.len() as f64;
+                per_combination[k] += r[k] / est.len() as f64;
             }
         }
         for k in 0..THETA_DIM {

@@ -322,7 +322,7 @@ fn evaluate_condition(
         .episodes
         .iter()
         .any(|e| e.len >= crate::wm_cmd::EVAL_STEPS);
-    if long_enough && run.wm.config.seq_len >= crate::wm_cmd::EVAL_STEPS {
+    if long_enough && crate::wm_cmd::evaluable(&run.wm.config) {
         let wm_ego = run.ego.as_ref();
         let split =
             crate::wm_cmd::split_metrics(&run.wm, &data, wm_ego, episodes.clamp(1, 32), &mut rng)?;
@@ -361,7 +361,7 @@ pub fn eval_run(
     seed: u64,
 ) -> Result<EvalReport> {
     let run = load_run(run_dir)?;
-    if run.wm.config.seq_len < crate::wm_cmd::EVAL_STEPS {
+    if !crate::wm_cmd::evaluable(&run.wm.config) {
         eprintln!(
             "warning: this run's world model was trained on {}-step sequences, shorter than the \
              {}-step evaluation sequences: its BEV PSNR, MAE and KL are left unmeasured (NaN)",

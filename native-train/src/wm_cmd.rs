@@ -629,6 +629,11 @@ const HORIZONS: [usize; 4] = [1, 5, 10, 16];
 /// world model trained on shorter sequences cannot be evaluated on it.
 pub const EVAL_STEPS: usize = K_CTX + HORIZONS[HORIZONS.len() - 1];
 
+/// Whether a world model was trained on sequences as long as the evaluation's.
+pub fn evaluable(config: &WmConfig) -> bool {
+    config.seq_len >= EVAL_STEPS
+}
+
 pub fn split_metrics(
     wm: &WorldModel,
     data: &dynadreamer_core::egodyn::data::Dataset,
@@ -639,7 +644,7 @@ pub fn split_metrics(
     use dynadreamer_core::wm::dist::{categorical_kl, straight_through_sample, unimix_probs};
     let device = Device::Cpu;
     let horizon = EVAL_STEPS - K_CTX;
-    if EVAL_STEPS > wm.config.seq_len {
+    if !evaluable(&wm.config) {
         anyhow::bail!(
             "the evaluation runs {K_CTX} context steps and {horizon} imagined ones, past the \
              {} steps this world model was trained on (wm.seq_len); train with seq_len ≥ \
