@@ -406,3 +406,143 @@ fn a_batch_steps_together_and_rejects_bad_actions_whole() {
     // The first environment did not step either.
     assert!(batch.envs.iter().all(|e| e.world().unwrap().step == 1));
 }
+
+/// A car standing `to_line` m before the stop line of `lane`, heading into `next`.
+fn waiting_car(
+    map: &dynadreamer_core::sim::road::RoadMap,
+    lane: usize,
+    next: usize,
+    to_line: f64,
+) -> Npc {
+    let stop = map.lanes[lane].length() - dynadreamer_core::sim::traffic::STOP_LINE_SETBACK;
+    Npc {
+        lane,
+        s: stop - to_line,
+        lateral: 0.0,
+        speed: 0.0,
+        accel: 0.0,
+        length: 4.5,
+        width: 1.9,
+        speed_factor: 1.0,
+        plan: vec![next, map.lanes[next].successors[0]],
+        granted: false,
+        waiting_since: None,
+        leaving: None,
+        next_decision: 1e9,
+    }
+}
+
+fn junction_traffic(npcs: Vec<Npc>) -> Traffic {
+    let mut t = Traffic::new(
+        TrafficConfig {
+            vehicles: npcs.len(),
+            ..TrafficConfig::default()
+        },
+        0,
+    );
+    t.npcs = npcs;
+    t
+}
+
+#[test]
+fn only_the_front_car_of_a_queue_is_let_into_a_junction() {
+    // An approach lane with two movements A and B, and a car standing on a lane C that
+    // conflicts with A but not with B: A is refused, B is free.
+    let map = maps::urban();
+    let index = TrafficIndex::new(&map);
+    let conflicts = |a: usize| {
+        index.conflicts[a]
+            .iter()
+            .map(|c| c.lane)
+            .collect::<Vec<_>>()
+    };
+    let car_conflicts = |a: usize| {
+        index.conflicts[a]
+            .iter()
+            .filter(|c| c.clear_car.is_some_and(|clear| clear > 5.0))
+            .map(|c| c.lane)
+            .collect::<Vec<_>>()
+    };
+    let (lane, a, b, c) = (0..map.lanes.len())
+        .filter(|&l| map.lanes[l].junction.is_none())
+        .flat_map(|l| {
+            let succ = map.lanes[l].successors.clone();
+            let pairs: Vec<(usize, usize)> = succ
+                .iter()
+                .flat_map(|&a| succ.iter().map(move |&b| (a, b)))
+                .filter(|(a, b)| a != b)
+                .collect();
+            pairs.into_iter().map(move |(a, b)| (l, a, b))
+        })
+        .filter(|&(_, a, _)| map.lanes[a].junction.is_some())
+        .find_map(|(l, a, b)| {
+            let free_for_b = conflicts(b);
+            car_conflicts(a)
+                .into_iter()
+                .find(|c| !free_for_b.contains(c) && map.lanes[*c].predecessors.len() == 1)
+                .map(|c| (l, a, b, c))
+        })
+        .expect("the urban map has an approach with a blocked and a free movement");
+    let ghost = EgoView::ghost(map.lanes[lane].center(0.0).pos, 0.0);
+    let mut blocker = waiting_car(&map, lane, a, 0.0);
+    blocker.lane = c;
+    blocker.s = 0.5;
+    blocker.plan = map.lanes[c].successors.clone();
+    blocker.granted = true;
+    let leader = waiting_car(&map, lane, a, 0.0);
+    let follower = waiting_car(&map, lane, b, 5.0);
+
+    // The follower alone at that distance is let into B...
+    let mut alone = junction_traffic(vec![blocker.clone(), follower.clone()]);
+    alone.step(&map, &index, &ghost, &[]);
+    alone.step(&map, &index, &ghost, &[]);
+    assert!(alone.npcs[1].granted, "B is free: the car is admitted");
+
+    // ...but behind a leader that waits for A it does not ask: a grant held from behind the
+    // leader would block the traffic the leader waits for.
+    let mut queue = junction_traffic(vec![blocker, leader, follower]);
+    for _ in 0..5 {
+        queue.step(&map, &index, &ghost, &[]);
+        if queue.npcs[1].lane == lane {
+            assert!(!queue.npcs[1].granted, "A is blocked by the car on C");
+            assert!(
+                !queue.npcs[2].granted,
+                "the follower asked from behind its leader"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_waiting_ego_at_its_line_does_not_hold_back_the_traffic_it_waits_for() {
+    // A car without right of way at the end of its approach, and a priority movement C
+    // across its path that the ego is about to take from 4.9 m before its line, standing.
+    let map = maps::urban();
+    let index = TrafficIndex::new(&map);
+    let (lane, a, c) = (0..map.lanes.len())
+        .filter(|&a| map.lanes[a].junction.is_some() && !map.lanes[a].priority)
+        .find_map(|a| {
+            let lane = map.lanes[a].predecessors[0];
+            index.conflicts[a]
+                .iter()
+                .find(|c| map.lanes[c.lane].priority && c.clear_car.is_some())
+                .map(|c| (lane, a, c.lane))
+        })
+        .expect("the urban map has a minor movement crossing a priority one");
+    let ghost = EgoView::ghost(map.lanes[lane].center(0.0).pos, 0.0);
+    let admitted = |ego_waits: bool| {
+        let mut t = junction_traffic(vec![waiting_car(&map, lane, a, 0.0)]);
+        t.ego_intent = Some((c, 4.9, 0.0));
+        t.ego_waiting = ego_waits.then_some((c, 0.0));
+        t.step(&map, &index, &ghost, &[]);
+        t.npcs[0].granted || t.npcs[0].lane != lane
+    };
+    assert!(
+        !admitted(false),
+        "an ego about to go with right of way is given way"
+    );
+    assert!(
+        admitted(true),
+        "an ego that is itself refused is ordered by who waited longer, not given way"
+    );
+}

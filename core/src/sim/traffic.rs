@@ -543,6 +543,13 @@ impl Traffic {
         self.occupancy.get(l).map_or(&[], Vec::as_slice)
     }
 
+    /// Whether nobody but `me` is ahead of arc length `s` on `lane`: only the front vehicle of
+    /// a queue asks to enter the junction. A follower granted while its leader waits would
+    /// hold the grant from behind it and refuse that very leader, and neither would move.
+    pub fn heads_its_queue(&self, lane: LaneId, s: f64, me: Option<usize>) -> bool {
+        self.occupants(lane).iter().all(|o| o.npc == me || o.s <= s)
+    }
+
     /// Nearest occupant ahead of arc length `s` on `lane` then along `plan`, within
     /// [`LOOKAHEAD`]: (distance between centres along the path, occupant). `me` is excluded.
     pub fn leader(
@@ -669,7 +676,12 @@ impl Traffic {
                         return false;
                     }
                 }
-                if let (Some(_), Some((ego_next, to_end, speed))) = (me, self.ego_intent) {
+                // An ego still approaching with right of way: a waiting ego is ordered by the
+                // waiting rule above, or a standing ego a few metres from its line would hold
+                // back the traffic it yields to, and each would wait for the other.
+                if let (Some(_), Some((ego_next, to_end, speed)), None) =
+                    (me, self.ego_intent, self.ego_waiting)
+                {
                     if ego_next == c
                         && !to.priority
                         && conflict_has_priority
@@ -773,7 +785,10 @@ impl Traffic {
                 .and_then(|n| Some((n, index.stop_point(map, npc.lane, npc.s, *n)?)))
             {
                 let to_end = stop - npc.s;
-                if !npc.granted && to_end < admission_distance(v) + 0.5 * npc.length {
+                if !npc.granted
+                    && to_end < admission_distance(v) + 0.5 * npc.length
+                    && self.heads_its_queue(npc.lane, npc.s, Some(i))
+                {
                     let since = npc.waiting_since.unwrap_or(self.time);
                     if self.may_enter(
                         map,
