@@ -576,8 +576,8 @@ fn main() -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
                 println!(
-                    "{} with {} NPCs, BEV {}: {:.0} env steps/s rendering, {:.0} without (one thread); expert {:.1} µs/step",
-                    report.scenario, report.npcs, report.bev, report.steps_per_sec_render, report.steps_per_sec_no_render, report.expert_us_per_step
+                    "{} with {} NPCs, BEV {}: {:.0} env steps/s rendering, {:.0} without (one thread); expert {:.1} µs/step (pure pursuit, which drives the measurement: {:.1})",
+                    report.scenario, report.npcs, report.bev, report.steps_per_sec_render, report.steps_per_sec_no_render, report.expert_us_per_step, report.pure_pursuit_us_per_step
                 );
             }
         }

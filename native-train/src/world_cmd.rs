@@ -217,17 +217,22 @@ pub struct SimBench {
     /// Env steps per second (one thread) with and without rendering the BEV.
     pub steps_per_sec_render: f64,
     pub steps_per_sec_no_render: f64,
-    /// Microseconds per step of the expert driver, measured apart from the env.
+    /// Microseconds per step of the expert driver (model-predictive steering), measured apart
+    /// from the env.
     pub expert_us_per_step: f64,
+    /// The same for the pure-pursuit expert that drives the measurement.
+    pub pure_pursuit_us_per_step: f64,
 }
 
-/// Times `DrivingEnv::step` alone, driven by the expert (whose own time is measured apart),
-/// resetting on episode end, for `seconds` with and then without rendering.
+/// Times `DrivingEnv::step` alone for `seconds` with and then without rendering, driven by
+/// the expert with pure-pursuit steering (the predictive expert costs about 200 times an env
+/// step, so a 10 s measurement of the env would take half an hour of wall time), resetting on
+/// episode end. The expert's own cost per step, predictive and pure pursuit, is measured
+/// apart.
 pub fn bench_sim(scenario: &str, bev: usize, seconds: f64) -> Result<SimBench> {
-    use std::time::{Duration, Instant};
+    use std::time::Duration;
     let mut results = [0.0; 2];
-    let mut expert_time = Duration::ZERO;
-    let mut expert_calls = 0u64;
+    let mut expert_us = [0.0; 2];
     let mut npcs = 0;
     for (k, render) in [true, false].into_iter().enumerate() {
         let mut config = EnvConfig::new(Scenario::parse(scenario)?);
@@ -235,27 +240,18 @@ pub fn bench_sim(scenario: &str, bev: usize, seconds: f64) -> Result<SimBench> {
         config.render = render;
         npcs = config.traffic.vehicles;
         let mut env = DrivingEnv::new(config)?;
-        let options = ResetOptions::default();
-        let mut seed = 0;
-        env.reset(seed, &options)?;
-        let mut expert = Expert::new();
-        let (mut stepping, mut steps) = (Duration::ZERO, 0u64);
-        while stepping.as_secs_f64() < seconds {
-            let t0 = Instant::now();
-            let action = expert.act(&mut env);
-            expert_time += t0.elapsed();
-            expert_calls += 1;
-            let t1 = Instant::now();
-            let step = env.step_action(action)?;
-            stepping += t1.elapsed();
-            steps += 1;
-            if step.terminated || step.truncated {
-                seed += 1;
-                env.reset(seed, &options)?;
-                expert = Expert::new();
-            }
-        }
+        let (stepping, steps, expert_time) =
+            drive_timed(&mut env, Expert::pure_pursuit, |stepping, _| {
+                stepping.as_secs_f64() < seconds
+            })?;
         results[k] = steps as f64 / stepping.as_secs_f64();
+        if !render {
+            expert_us[1] = expert_time.as_secs_f64() * 1e6 / steps.max(1) as f64;
+            let budget = Duration::from_secs_f64(seconds.min(5.0));
+            let (_, calls, expert_time) =
+                drive_timed(&mut env, Expert::new, |_, expert| expert < budget)?;
+            expert_us[0] = expert_time.as_secs_f64() * 1e6 / calls.max(1) as f64;
+        }
     }
     Ok(SimBench {
         scenario: scenario.into(),
@@ -264,8 +260,39 @@ pub fn bench_sim(scenario: &str, bev: usize, seconds: f64) -> Result<SimBench> {
         seconds,
         steps_per_sec_render: results[0],
         steps_per_sec_no_render: results[1],
-        expert_us_per_step: expert_time.as_secs_f64() * 1e6 / expert_calls.max(1) as f64,
+        expert_us_per_step: expert_us[0],
+        pure_pursuit_us_per_step: expert_us[1],
     })
+}
+
+/// Drives `env` from seed 0 with a fresh `make_expert()` per episode while `go(env time,
+/// expert time)` holds: (time in `DrivingEnv::step`, steps, time in the expert).
+fn drive_timed(
+    env: &mut DrivingEnv,
+    make_expert: fn() -> Expert,
+    go: impl Fn(std::time::Duration, std::time::Duration) -> bool,
+) -> Result<(std::time::Duration, u64, std::time::Duration)> {
+    use std::time::{Duration, Instant};
+    let options = ResetOptions::default();
+    let mut seed = 0;
+    env.reset(seed, &options)?;
+    let mut expert = make_expert();
+    let (mut stepping, mut steps, mut expert_time) = (Duration::ZERO, 0u64, Duration::ZERO);
+    while go(stepping, expert_time) {
+        let t0 = Instant::now();
+        let action = expert.act(env);
+        expert_time += t0.elapsed();
+        let t1 = Instant::now();
+        let step = env.step_action(action)?;
+        stepping += t1.elapsed();
+        steps += 1;
+        if step.terminated || step.truncated {
+            seed += 1;
+            env.reset(seed, &options)?;
+            expert = make_expert();
+        }
+    }
+    Ok((stepping, steps, expert_time))
 }
 
 /// Frames (each `size` × `size` RGB) side by side with a 2-pixel white gap: (width, rgb).

@@ -487,6 +487,13 @@ impl Builder {
     }
 }
 
+/// How far the urban map's border T-junctions reach along their arms (m; 12 elsewhere). An
+/// arterial ends at each of them, so its outer lane must turn right, onto a one-lane street
+/// whose oncoming traffic stands at the junction's edge. A 12 m reach leaves that turn a
+/// 6.75 m radius, tighter than a bus can steer (the Fusorosa's 5.63 m wheelbase at its 36°
+/// lock turns on 7.7 m): it swings into the oncoming lane. 18 m gives 12.75 m.
+pub const BORDER_JUNCTION_REACH: f64 = 18.0;
+
 /// The urban map (Town03 class).
 pub fn urban() -> RoadMap {
     // Node grid: 4 × 4 at 120 m spacing, corners replaced by curved streets.
@@ -496,10 +503,13 @@ pub fn urban() -> RoadMap {
     let roundabout = node(2, 2);
     let ring_radius = 22.0;
     let is_corner = |i: usize, j: usize| (i == 0 || i == 3) && (j == 0 || j == 3);
+    let on_border = |n: usize| n / 4 == 0 || n / 4 == 3 || n % 4 == 0 || n % 4 == 3;
     // How far from a node its junction area extends along each arm.
     let reach = |n: usize| {
         if n == roundabout {
             ring_radius + LANE_WIDTH + 14.0
+        } else if on_border(n) {
+            BORDER_JUNCTION_REACH
         } else {
             12.0
         }
