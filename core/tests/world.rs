@@ -282,6 +282,22 @@ fn world_fingerprint_is_the_golden_value() {
     assert_ne!(longer, hash);
 }
 
+/// The same run rendered, every frame's pixels hashed too, at both BEV sizes;
+/// `web/tests/determinism.rs` checks the same golden files in wasm.
+const GOLDEN_BEV_128: &str = include_str!("golden/bev_urban_seed11_200_128.hex");
+const GOLDEN_BEV_64: &str = include_str!("golden/bev_urban_seed11_200_64.hex");
+
+#[test]
+fn rendered_fingerprints_are_the_golden_values() {
+    use dynadreamer_core::sim::env::fingerprint_frames;
+    let at = |size| fingerprint_frames(Scenario::Urban, 11, 200, Some(size)).unwrap();
+    let (large, small) = (at(128), at(64));
+    assert_eq!(large, GOLDEN_BEV_128.trim(), "128 px frames");
+    assert_eq!(small, GOLDEN_BEV_64.trim(), "64 px frames");
+    let unrendered = fingerprint_frames(Scenario::Urban, 11, 200, None).unwrap();
+    assert_ne!(large, unrendered);
+}
+
 #[test]
 fn snapshot_restore_replays_exactly() {
     let mut env = DrivingEnv::new(EnvConfig::new(Scenario::Highway)).unwrap();

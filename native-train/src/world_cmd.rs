@@ -49,7 +49,7 @@ pub fn draw_map(scenario: &str) -> Result<(usize, usize, Vec<u8>)> {
                 c.pos - f * 1.0 - l * 0.9,
             ]
             .map(to_px);
-            let color: &[u8] = if lane.junction.is_some() {
+            let color: &[u8; 3] = if lane.junction.is_some() {
                 &[120, 200, 255]
             } else {
                 &[255, 255, 255]

@@ -36,6 +36,20 @@ pub fn world_fingerprint(scenario: &str, seed: u32, steps: u32) -> Result<String
         .map_err(|e| JsError::new(&e.to_string()))
 }
 
+/// The world fingerprint with `bev` × `bev` frames rendered and their pixels hashed
+/// (`dynadreamer_core::sim::env::fingerprint_frames`), identical natively.
+#[wasm_bindgen(js_name = bevFingerprint)]
+pub fn bev_fingerprint(scenario: &str, seed: u32, steps: u32, bev: u32) -> Result<String, JsError> {
+    let scenario = Scenario::parse(scenario).map_err(|e| JsError::new(&e.to_string()))?;
+    env::fingerprint_frames(
+        scenario,
+        u64::from(seed),
+        steps as usize,
+        Some(bev as usize),
+    )
+    .map_err(|e| JsError::new(&e.to_string()))
+}
+
 #[wasm_bindgen]
 extern "C" {
     /// Milliseconds with sub-millisecond resolution, in pages, workers and node alike.

@@ -1,7 +1,7 @@
 //! Runs under `wasm-pack test --node web`: the chassis and the whole driving world are
 //! bit-identical in wasm and natively.
 
-use dynadreamer_web::{chassis_fingerprint, vehicle_names, world_fingerprint};
+use dynadreamer_web::{bev_fingerprint, chassis_fingerprint, vehicle_names, world_fingerprint};
 use wasm_bindgen_test::wasm_bindgen_test;
 
 const GOLDEN_FINGERPRINT: &str =
@@ -30,6 +30,27 @@ fn world_fingerprint_matches_the_native_golden_value() {
         world_fingerprint("urban", 11, 500).unwrap(),
         GOLDEN_WORLD.trim()
     );
+}
+
+#[wasm_bindgen_test]
+fn rendered_fingerprints_match_the_native_golden_values() {
+    let golden = [
+        (
+            128,
+            include_str!("../../core/tests/golden/bev_urban_seed11_200_128.hex"),
+        ),
+        (
+            64,
+            include_str!("../../core/tests/golden/bev_urban_seed11_200_64.hex"),
+        ),
+    ];
+    for (size, hash) in golden {
+        assert_eq!(
+            bev_fingerprint("urban", 11, 200, size).unwrap(),
+            hash.trim(),
+            "{size} px"
+        );
+    }
 }
 
 #[wasm_bindgen_test]

@@ -34,10 +34,16 @@ const ROAD: u8 = 1;
 const MARKING: u8 = 2;
 
 /// Fills the convex polygon `points` (pixel coordinates, x right, y down) into `image`
-/// (`width` × `height`, `channels` bytes per pixel) with `color`: every pixel whose centre is
-/// inside. `color.len()` must equal `channels`.
-pub fn fill_convex(image: &mut [u8], width: usize, height: usize, points: &[DVec2], color: &[u8]) {
-    let channels = color.len();
+/// (`width` × `height`, `C` bytes per pixel) with `color`: every pixel whose centre is inside.
+/// (`C` is a constant so that a pixel's copy is a store, not a call.)
+pub fn fill_convex<const C: usize>(
+    image: &mut [u8],
+    width: usize,
+    height: usize,
+    points: &[DVec2],
+    color: &[u8; C],
+) {
+    let channels = C;
     let (mut y_lo, mut y_hi) = (f64::MAX, f64::MIN);
     for p in points {
         y_lo = y_lo.min(p.y);
@@ -68,10 +74,10 @@ pub fn fill_convex(image: &mut [u8], width: usize, height: usize, points: &[DVec
         if col_end < col_start as i64 {
             continue;
         }
-        let base = row * width;
-        for col in col_start..=col_end as usize {
-            let k = (base + col) * channels;
-            image[k..k + channels].copy_from_slice(color);
+        let span = &mut image
+            [(row * width + col_start) * channels..(row * width + col_end as usize + 1) * channels];
+        for pixel in span.chunks_exact_mut(C) {
+            pixel.copy_from_slice(color);
         }
     }
 }
@@ -84,14 +90,12 @@ pub struct RoadRaster {
     pub resolution: f64,
     pub width: usize,
     pub height: usize,
-    /// Classes in 8 × 8 tiles (one 64-byte cache line each, tiles row-major, row 0 at the
-    /// smallest y): a frame's rotated walk then stays within a few hundred cache lines.
+    /// Classes, row-major, row 0 at the smallest y. (8 × 8 tiles of one cache line each were
+    /// tried: the frame's walk touches about as many lines either way, and the tiled index
+    /// costs more instructions per pixel than the misses it saves; the linear layout renders
+    /// a 128 px frame 1.5 times as fast.)
     cells: Vec<u8>,
-    tiles_x: usize,
 }
-
-/// Side of a raster tile (cells).
-const TILE: usize = 8;
 
 impl RoadRaster {
     /// Rasterises every lane of `map` at `resolution` m per cell. Markings are drawn at least
@@ -144,32 +148,18 @@ impl RoadRaster {
                 }
             }
         }
-        let tiles_x = width.div_ceil(TILE);
-        let tiles_y = height.div_ceil(TILE);
-        let mut raster = Self {
+        Self {
             origin: lo,
             resolution,
             width,
             height,
-            cells: vec![OFF_ROAD; tiles_x * tiles_y * TILE * TILE],
-            tiles_x,
-        };
-        for y in 0..height {
-            for x in 0..width {
-                let k = raster.tiled_index(x, y);
-                raster.cells[k] = linear[y * width + x];
-            }
+            cells: linear,
         }
-        raster
-    }
-
-    fn tiled_index(&self, x: usize, y: usize) -> usize {
-        ((y / TILE) * self.tiles_x + x / TILE) * (TILE * TILE) + (y % TILE) * TILE + x % TILE
     }
 
     /// Class of cell (x, y), which must lie inside the raster.
     pub fn cell(&self, x: usize, y: usize) -> u8 {
-        self.cells[self.tiled_index(x, y)]
+        self.cells[y * self.width + x]
     }
 
     /// The whole map as an RGB image, north up (for `dynadreamer map`).
@@ -303,17 +293,27 @@ impl BevRenderer {
         let inside = corners
             .iter()
             .all(|&(x, y)| x >= 0 && y >= 0 && x < limit_x && y < limit_y);
-        let colors = [COLOR_BACKGROUND, COLOR_ROAD, COLOR_MARKING];
-        for (row, pixels) in out.chunks_exact_mut(n * 3).enumerate() {
+        let mut palette = [[0u8; 3]; 4];
+        palette[..3].copy_from_slice(&[COLOR_BACKGROUND, COLOR_ROAD, COLOR_MARKING]);
+        let cells = &raster.cells;
+        let width = raster.width;
+        let class_at = |x: i64, y: i64| cells[(y >> 20) as usize * width + (x >> 20) as usize];
+        for (row, pixels) in out[..n * n * 3].chunks_exact_mut(n * 3).enumerate() {
             let (mut x, mut y) = (sx + row as i64 * rx, sy + row as i64 * ry);
-            for pixel in pixels.chunks_exact_mut(3) {
-                if inside || (x >= 0 && y >= 0 && x < limit_x && y < limit_y) {
-                    // Unconditional write: the background colour is black, like the cleared frame.
-                    let class = raster.cell((x >> 20) as usize, (y >> 20) as usize);
-                    pixel.copy_from_slice(&colors[class as usize]);
+            if inside {
+                for pixel in pixels.chunks_exact_mut(3) {
+                    pixel.copy_from_slice(&palette[usize::from(class_at(x, y) & 3)]);
+                    x += cx;
+                    y += cy;
                 }
-                x += cx;
-                y += cy;
+            } else {
+                for pixel in pixels.chunks_exact_mut(3) {
+                    if x >= 0 && y >= 0 && x < limit_x && y < limit_y {
+                        pixel.copy_from_slice(&palette[usize::from(class_at(x, y) & 3)]);
+                    }
+                    x += cx;
+                    y += cy;
+                }
             }
         }
     }

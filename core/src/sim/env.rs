@@ -629,8 +629,22 @@ pub fn hash_step(hash: &mut TrajectoryHash, step: &Step) {
 /// (training pool, randomised, no rendering), starting from `seed` and resetting with the next
 /// seed whenever an episode ends, hashed over every step's ego state, reward and position.
 pub fn fingerprint(scenario: Scenario, seed: u64, steps: usize) -> Result<String, EnvError> {
+    fingerprint_frames(scenario, seed, steps, None)
+}
+
+/// `fingerprint`, rendering `bev` × `bev` frames when given and hashing every frame's pixels
+/// as well: the renderer's determinism fingerprint.
+pub fn fingerprint_frames(
+    scenario: Scenario,
+    seed: u64,
+    steps: usize,
+    bev: Option<usize>,
+) -> Result<String, EnvError> {
     let mut config = EnvConfig::new(scenario);
     config.render = false;
+    if let Some(size) = bev {
+        config = config.with_bev_size(size);
+    }
     let mut env = DrivingEnv::new(config)?;
     let options = ResetOptions::default();
     let mut episode_seed = seed;
@@ -641,6 +655,7 @@ pub fn fingerprint(scenario: Scenario, seed: u64, steps: usize) -> Result<String
         let action = expert.act(&mut env);
         let step = env.step_action(action)?;
         hash_step(&mut hash, &step);
+        hash.bytes(&step.obs.bev);
         if step.terminated || step.truncated {
             episode_seed += 1;
             env.reset(episode_seed, &options)?;

@@ -503,7 +503,7 @@ pub fn urban() -> RoadMap {
     let roundabout = node(2, 2);
     let ring_radius = 22.0;
     let is_corner = |i: usize, j: usize| (i == 0 || i == 3) && (j == 0 || j == 3);
-    let on_border = |n: usize| n / 4 == 0 || n / 4 == 3 || n % 4 == 0 || n % 4 == 3;
+    let on_border = |n: usize| [n / 4, n % 4].iter().any(|&k| k == 0 || k == 3);
     // How far from a node its junction area extends along each arm.
     let reach = |n: usize| {
         if n == roundabout {
