@@ -87,7 +87,11 @@ impl TrainConfig {
         let run = match name {
             "smoke" => RunConfig {
                 scenario: "urban".into(),
-                seed: 0,
+                // Updates start once a warm-up episode is a sequence (24 steps) long, and the
+                // smoke tests need them before step 128. Urban episodes of random actions last
+                // 9-65 steps; the first 128 steps of seeds 1-5 hold one that long, and seed 0 has
+                // held none since session 8's map change (its longest: 22).
+                seed: 1,
                 env_steps: 160,
                 warmup_steps: 96,
                 train_every: 16,

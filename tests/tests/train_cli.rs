@@ -239,9 +239,11 @@ fn killed_run_resumes_from_its_last_checkpoint() {
     let replay = std::fs::read(dir.join("checkpoint/replay.safetensors")).unwrap();
     let replay = dynadreamer_core::egodyn::data::Dataset::from_safetensors(&replay).unwrap();
     let closed = replay.episodes.iter().map(|e| e.len).sum::<usize>();
+    // Each closed episode holds its steps and its final state.
+    let closed_steps = closed - replay.episodes.len();
     assert!(
-        replay.len() == closed && closed <= saved_steps && closed > 0,
-        "closed episodes only: {closed} of {saved_steps} steps"
+        replay.len() == closed && closed_steps <= saved_steps && closed_steps > 0,
+        "closed episodes only: {closed_steps} of {saved_steps} steps"
     );
     let mut first_step = None;
     let resumed = train(&full, &dir, true, |done, _| {
