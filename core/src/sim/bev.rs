@@ -197,8 +197,9 @@ pub struct WorldBox {
 impl WorldBox {
     /// Corners, counter-clockwise from front-left... in world coordinates.
     pub fn corners(&self) -> [DVec2; 4] {
-        let f = DVec2::new(libm::cos(self.heading), libm::sin(self.heading)) * (0.5 * self.length);
-        let l = DVec2::new(-libm::sin(self.heading), libm::cos(self.heading)) * (0.5 * self.width);
+        let (sin, cos) = (libm::sin(self.heading), libm::cos(self.heading));
+        let f = DVec2::new(cos, sin) * (0.5 * self.length);
+        let l = DVec2::new(-sin, cos) * (0.5 * self.width);
         [
             self.center + f + l,
             self.center - f + l,

@@ -20,6 +20,12 @@ pub struct CurvePoint {
     pub curvature: f64,
 }
 
+/// The point `r` m to the left of the centreline pose `c` (what `Lane::position` gives for
+/// the `s` of `c`).
+pub fn offset(c: &CurvePoint, r: f64) -> DVec2 {
+    c.pos + DVec2::new(-libm::sin(c.heading), libm::cos(c.heading)) * r
+}
+
 /// One tangent-continuous piece of a centreline, starting at `start` with `heading`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "lowercase")]
@@ -337,8 +343,7 @@ impl Lane {
 
     /// World position of the curvilinear point (s, r).
     pub fn position(&self, s: f64, r: f64) -> DVec2 {
-        let c = self.center(s);
-        c.pos + DVec2::new(-libm::sin(c.heading), libm::cos(c.heading)) * r
+        offset(&self.center(s), r)
     }
 
     /// Centreline curvature at `s` (1/m), without evaluating the position.

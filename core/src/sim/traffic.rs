@@ -402,7 +402,7 @@ impl Traffic {
         let n = &self.npcs[i];
         let lane = &map.lanes[n.lane];
         let c = lane.center(n.s);
-        let pos = lane.position(n.s, n.lateral);
+        let pos = super::road::offset(&c, n.lateral);
         // During a lane change the body yaws toward the new lane.
         let yaw = if n.lateral != 0.0 && n.speed > 0.5 {
             -libm::atan(n.lateral.signum() * LANE_CHANGE_RATE / n.speed)
