@@ -231,9 +231,11 @@ pub struct SimBench {
 /// apart.
 pub fn bench_sim(scenario: &str, bev: usize, seconds: f64) -> Result<SimBench> {
     use std::time::Duration;
+    let per_step_us = |time: Duration, calls: u64| time.as_secs_f64() * 1e6 / calls.max(1) as f64;
     let mut results = [0.0; 2];
-    let mut expert_us = [0.0; 2];
+    let mut pure_pursuit_us = 0.0;
     let mut npcs = 0;
+    let mut last_env = None;
     for (k, render) in [true, false].into_iter().enumerate() {
         let mut config = EnvConfig::new(Scenario::parse(scenario)?);
         config.bev_size = bev;
@@ -245,14 +247,13 @@ pub fn bench_sim(scenario: &str, bev: usize, seconds: f64) -> Result<SimBench> {
                 stepping.as_secs_f64() < seconds
             })?;
         results[k] = steps as f64 / stepping.as_secs_f64();
-        if !render {
-            expert_us[1] = expert_time.as_secs_f64() * 1e6 / steps.max(1) as f64;
-            let budget = Duration::from_secs_f64(seconds.min(5.0));
-            let (_, calls, expert_time) =
-                drive_timed(&mut env, Expert::new, |_, expert| expert < budget)?;
-            expert_us[0] = expert_time.as_secs_f64() * 1e6 / calls.max(1) as f64;
-        }
+        pure_pursuit_us = per_step_us(expert_time, steps);
+        last_env = Some(env);
     }
+    // The predictive expert on the unrendered env, for at most 5 s of its own time.
+    let mut env = last_env.expect("two passes ran");
+    let budget = Duration::from_secs_f64(seconds.min(5.0));
+    let (_, calls, expert_time) = drive_timed(&mut env, Expert::new, |_, expert| expert < budget)?;
     Ok(SimBench {
         scenario: scenario.into(),
         bev,
@@ -260,8 +261,8 @@ pub fn bench_sim(scenario: &str, bev: usize, seconds: f64) -> Result<SimBench> {
         seconds,
         steps_per_sec_render: results[0],
         steps_per_sec_no_render: results[1],
-        expert_us_per_step: expert_us[0],
-        pure_pursuit_us_per_step: expert_us[1],
+        expert_us_per_step: per_step_us(expert_time, calls),
+        pure_pursuit_us_per_step: pure_pursuit_us,
     })
 }
 

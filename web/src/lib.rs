@@ -31,23 +31,25 @@ pub fn chassis_fingerprint(vehicle: &str, seed: u32, steps: u32) -> Result<Strin
 /// (see `dynadreamer_core::sim::env::fingerprint`), 16 hex digits, identical natively.
 #[wasm_bindgen(js_name = worldFingerprint)]
 pub fn world_fingerprint(scenario: &str, seed: u32, steps: u32) -> Result<String, JsError> {
-    let scenario = Scenario::parse(scenario).map_err(|e| JsError::new(&e.to_string()))?;
-    env::fingerprint(scenario, u64::from(seed), steps as usize)
-        .map_err(|e| JsError::new(&e.to_string()))
+    fingerprint_frames(scenario, seed, steps, None)
 }
 
 /// The world fingerprint with `bev` × `bev` frames rendered and their pixels hashed
 /// (`dynadreamer_core::sim::env::fingerprint_frames`), identical natively.
 #[wasm_bindgen(js_name = bevFingerprint)]
 pub fn bev_fingerprint(scenario: &str, seed: u32, steps: u32, bev: u32) -> Result<String, JsError> {
+    fingerprint_frames(scenario, seed, steps, Some(bev as usize))
+}
+
+fn fingerprint_frames(
+    scenario: &str,
+    seed: u32,
+    steps: u32,
+    bev: Option<usize>,
+) -> Result<String, JsError> {
     let scenario = Scenario::parse(scenario).map_err(|e| JsError::new(&e.to_string()))?;
-    env::fingerprint_frames(
-        scenario,
-        u64::from(seed),
-        steps as usize,
-        Some(bev as usize),
-    )
-    .map_err(|e| JsError::new(&e.to_string()))
+    env::fingerprint_frames(scenario, u64::from(seed), steps as usize, bev)
+        .map_err(|e| JsError::new(&e.to_string()))
 }
 
 #[wasm_bindgen]

@@ -43,7 +43,6 @@ pub fn fill_convex<const C: usize>(
     points: &[DVec2],
     color: &[u8; C],
 ) {
-    let channels = C;
     let (mut y_lo, mut y_hi) = (f64::MAX, f64::MIN);
     for p in points {
         y_lo = y_lo.min(p.y);
@@ -74,8 +73,8 @@ pub fn fill_convex<const C: usize>(
         if col_end < col_start as i64 {
             continue;
         }
-        let span = &mut image
-            [(row * width + col_start) * channels..(row * width + col_end as usize + 1) * channels];
+        let span =
+            &mut image[(row * width + col_start) * C..(row * width + col_end as usize + 1) * C];
         for pixel in span.chunks_exact_mut(C) {
             pixel.copy_from_slice(color);
         }
@@ -294,11 +293,10 @@ impl BevRenderer {
         let inside = corners
             .iter()
             .all(|&(x, y)| x >= 0 && y >= 0 && x < limit_x && y < limit_y);
+        // Four entries, indexed by the class masked to 2 bits: no bounds check per pixel.
         let mut palette = [[0u8; 3]; 4];
         palette[..3].copy_from_slice(&[COLOR_BACKGROUND, COLOR_ROAD, COLOR_MARKING]);
-        let cells = &raster.cells;
-        let width = raster.width;
-        let class_at = |x: i64, y: i64| cells[(y >> 20) as usize * width + (x >> 20) as usize];
+        let class_at = |x: i64, y: i64| raster.cell((x >> 20) as usize, (y >> 20) as usize);
         for (row, pixels) in out[..n * n * 3].chunks_exact_mut(n * 3).enumerate() {
             let (mut x, mut y) = (sx + row as i64 * rx, sy + row as i64 * ry);
             if inside {

@@ -1,7 +1,7 @@
 //! The expert driver: route following by model-predictive steering around a pure-pursuit
 //! guess, speed control toward v_des with curve speeds, IDM gap keeping to the leader on the
-//! route, and the same junction admission and merge yielding as the background traffic. Used for data collection, tests, and as the
-//! reference for what success rate is achievable. It reads privileged state (route, traffic,
+//! route, and the same junction admission and merge yielding as the background traffic. Used
+//! for data collection, tests, and as the reference for what success rate is achievable. It reads privileged state (route, traffic,
 //! the vehicle's own geometry and actuator limits), as an expert may.
 
 use glam::DVec2;
