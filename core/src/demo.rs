@@ -414,10 +414,18 @@ impl Session {
         let ego_predicted = match (&m.ego, &seen.psi, self.driver.theta_hat) {
             (Some(ego), Some(psi), Some(theta)) => {
                 let device = Device::Cpu;
+                let window = self
+                    .driver
+                    .identifier()
+                    .window_actions(&device)?
+                    .ok_or_else(|| {
+                        candle_core::Error::Msg("demo: the identifier has no window yet".into())
+                    })?;
                 let next = ego.predict(
                     &psi.squeeze(1)?,
                     &Tensor::from_slice(&state, (1, 6), &device)?,
                     &Tensor::from_slice(&action, (1, 2), &device)?,
+                    &ego.recent_actions(&window)?,
                     &Tensor::from_slice(&theta, (1, 7), &device)?,
                 )?;
                 let v = next.flatten_all()?.to_vec1::<f32>()?;

@@ -50,7 +50,9 @@ fn zero_initialised_tire_is_linear_and_predictor_is_the_ode_step() {
     let psi = Tensor::randn(0f32, 1.0, (1, m.config.context), &Device::Cpu).unwrap();
     let state = row(&[12.0, 0.1, 0.5, 1.0, 0.08, 0.2]);
     let action = row(&[0.3, -0.2]);
-    let predicted = values(&m.predict(&psi, &state, &action, &theta).unwrap());
+    let window = Tensor::randn(0f32, 0.5, (1, m.config.window, 2), &Device::Cpu).unwrap();
+    let recent = m.recent_actions(&window).unwrap();
+    let predicted = values(&m.predict(&psi, &state, &action, &recent, &theta).unwrap());
     let ode = values(
         &m.predictor
             .physics(&state, &action, &theta, &m.config)
@@ -204,6 +206,7 @@ fn small_data() -> Dataset {
         3,
         Exploration::default(),
         None,
+        2,
         |_| {},
     )
     .unwrap()
@@ -475,6 +478,7 @@ fn replay_trim_drops_the_oldest_episodes_and_keeps_the_index() {
         21,
         Exploration::default(),
         Some(64),
+        2,
         |_| {},
     )
     .unwrap();
@@ -494,4 +498,148 @@ fn replay_trim_drops_the_oldest_episodes_and_keeps_the_index() {
     // A capacity above the size drops nothing.
     data.trim(1_000_000);
     assert_eq!(data.episodes.len(), 1);
+}
+
+/// A smoke model whose residual's zero-initialised output layer is set to random weights, so
+/// that the residual's inputs show in the prediction.
+fn model_with_live_residual(config: EgoDynConfig) -> EgoDynamics {
+    let m = EgoDynamics::new(config, Normaliser::from_fleet(SCALE), &Device::Cpu).unwrap();
+    let vars = m.vars();
+    let out = &vars["predictor.residual.l2.weight"];
+    out.set(&Tensor::randn(0f32, 0.3, out.shape(), &Device::Cpu).unwrap())
+        .unwrap();
+    m
+}
+
+#[test]
+fn the_residual_reads_the_recent_actions_and_with_velocities_only_not_the_accelerations() {
+    let config = EgoDynConfig {
+        action_history: 3,
+        residual_velocities_only: true,
+        ..EgoDynConfig::smoke()
+    };
+    let m = model_with_live_residual(config.clone());
+    let theta = row(&theta_of("Model3"));
+    let psi = Tensor::randn(0f32, 1.0, (1, config.context), &Device::Cpu).unwrap();
+    let action = row(&[0.3, -0.2]);
+    let window = Tensor::randn(0f32, 0.5, (1, config.window, 2), &Device::Cpu).unwrap();
+    let recent = m.recent_actions(&window).unwrap();
+    let state = row(&[12.0, 0.1, 0.5, 1.0, 0.08, 0.2]);
+    let predict =
+        |state: &Tensor, recent| values(&m.predict(&psi, state, &action, recent, &theta).unwrap());
+    let base = predict(&state, &recent);
+    // Other accelerations (ax, ay, ω̇) in x_t: the same prediction.
+    let other_accelerations = row(&[12.0, 0.1, -2.0, 3.0, 0.08, -1.0]);
+    assert_eq!(predict(&other_accelerations, &recent), base);
+    // Another a_{t−1}: another prediction.
+    let other_window = window
+        .slice_assign(
+            &[0..1, config.window - 1..config.window, 0..2],
+            &Tensor::ones((1, 1, 2), candle_core::DType::F32, &Device::Cpu).unwrap(),
+        )
+        .unwrap();
+    let moved = predict(&state, &m.recent_actions(&other_window).unwrap());
+    let change: f32 = moved.iter().zip(&base).map(|(a, b)| (a - b).abs()).sum();
+    assert!(
+        change > 1e-4,
+        "a_{{t-1}} changed the prediction by only {change}"
+    );
+    // Without the option the accelerations are read.
+    let reads_all = model_with_live_residual(EgoDynConfig {
+        residual_velocities_only: false,
+        ..config
+    });
+    let p = |s: &Tensor| {
+        values(
+            &reads_all
+                .predict(
+                    &psi,
+                    s,
+                    &action,
+                    &reads_all.recent_actions(&window).unwrap(),
+                    &theta,
+                )
+                .unwrap(),
+        )
+    };
+    assert_ne!(p(&state), p(&other_accelerations));
+}
+
+#[test]
+fn the_rollout_slides_the_executed_actions_into_the_recent_ones() {
+    let data = small_data();
+    let config = EgoDynConfig {
+        action_history: 3,
+        ..EgoDynConfig::smoke()
+    };
+    let m = model_with_live_residual(config.clone());
+    let idx: Vec<usize> = data.origins().into_iter().step_by(5).take(4).collect();
+    let batch = data.batch(&idx, config.window, 2, m.device()).unwrap();
+    let encoded = m
+        .encode(&batch.window_states, &batch.window_actions)
+        .unwrap();
+    let rolled = m.rollout(&encoded, &batch, 2).unwrap();
+    // Step by step: a_t joins the recent actions before a_{t+1} is applied.
+    let a0 = batch.actions.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
+    let a1 = batch.actions.narrow(1, 1, 1).unwrap().squeeze(1).unwrap();
+    let recent = m.recent_actions(&batch.window_actions).unwrap();
+    let x1 = m
+        .predict(
+            &encoded.psi,
+            &batch.origin,
+            &a0,
+            &recent,
+            &encoded.theta_hat,
+        )
+        .unwrap();
+    let x2 = m
+        .predict(
+            &encoded.psi,
+            &x1,
+            &a1,
+            &recent.after(&a0).unwrap(),
+            &encoded.theta_hat,
+        )
+        .unwrap();
+    assert_eq!(values(&rolled.narrow(1, 1, 1).unwrap()), values(&x2));
+    // Holding the recent actions instead gives another second step.
+    let held = m
+        .predict(&encoded.psi, &x1, &a1, &recent, &encoded.theta_hat)
+        .unwrap();
+    assert_ne!(values(&held), values(&x2));
+}
+
+#[test]
+fn collecting_on_two_threads_gives_the_same_dataset_as_on_one() {
+    let run = |threads| {
+        collect(
+            &VehicleChoice::TrainPool,
+            2,
+            40,
+            Exploration::default(),
+            None,
+            threads,
+            |_| {},
+        )
+        .unwrap()
+    };
+    let (one, two) = (run(1), run(2));
+    assert_eq!(one.episodes.len(), 2);
+    assert_eq!(one, two);
+}
+
+#[test]
+fn an_action_history_longer_than_the_window_is_refused() {
+    let config = EgoDynConfig {
+        action_history: 9,
+        ..EgoDynConfig::smoke()
+    };
+    let err = EgoDynamics::new(config, Normaliser::from_fleet(SCALE), &Device::Cpu)
+        .err()
+        .expect("refused");
+    assert!(
+        err.to_string()
+            .contains("action_history 9 exceeds the window 8"),
+        "{err}"
+    );
 }

@@ -117,9 +117,14 @@ pub fn collect_cmd(
     ];
     let mut files = Vec::new();
     for (path, vehicle, n, s) in jobs {
-        let mut bar = Progress::new(&format!("collect {}", path.display()), n);
-        let data = collect(&vehicle, n, s, Exploration::default(), bev, |e| {
-            bar.tick(e + 1, "")
+        let bar = std::sync::Mutex::new(Progress::new(&format!("collect {}", path.display()), n));
+        let finished = std::sync::atomic::AtomicUsize::new(0);
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let data = collect(&vehicle, n, s, Exploration::default(), bev, threads, |_| {
+            let done = finished.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            if let Ok(mut bar) = bar.lock() {
+                bar.tick(done, "");
+            }
         })?;
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir)?;
@@ -163,6 +168,7 @@ pub fn train_cmd(
     preset: &str,
     updates: Option<usize>,
     seed: u64,
+    sets: &[String],
     out: &Path,
 ) -> Result<RunInfo> {
     let mut config = EgoDynConfig::preset(preset)
@@ -172,11 +178,10 @@ pub fn train_cmd(
         config.updates = u;
     }
     config.seed = seed;
+    let config = crate::train_cmd::with_overrides(&config, sets)?;
     // Measured here: one thread runs an update of this small model in 320 ms, two in 430 ms
     // (the per-op overhead of rayon outweighs the split); a user's own setting wins.
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        std::env::set_var("RAYON_NUM_THREADS", "1");
-    }
+    crate::pin_gemm_threads(1);
     let data = load_data(data_path)?;
     let device = Device::Cpu;
     let norm = Normaliser::from_fleet(data.state_scale());

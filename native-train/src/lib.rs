@@ -13,6 +13,15 @@ pub mod train_cmd;
 pub mod wm_cmd;
 pub mod world_cmd;
 
+/// Fixes rayon's thread count (the gemm kernels' pool) at `default` unless the user set
+/// `RAYON_NUM_THREADS`: with it unset, candle counts the physical cores again on every matmul,
+/// by reading and parsing /proc/cpuinfo (15% of a demo tick natively, `bench demo` under perf).
+pub fn pin_gemm_threads(default: usize) {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", default.max(1).to_string());
+    }
+}
+
 /// Process settings for training speed, called first thing by the binary:
 /// - glibc keeps freed training buffers instead of returning every allocation above its
 ///   dynamic mmap threshold to the kernel on free (the page faults and TLB shootdowns of

@@ -180,6 +180,9 @@ enum EgodynCommand {
         updates: Option<usize>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Typed overrides of the preset, e.g. --set alpha_param=0.5 --set action_history=0.
+        #[arg(long = "set")]
+        sets: Vec<String>,
         #[arg(long)]
         out: String,
     },
@@ -288,7 +291,18 @@ enum BenchCommand {
 
 fn main() -> Result<()> {
     dynadreamer_train::tune_runtime();
-    match Cli::parse().command {
+    let command = Cli::parse().command;
+    if !matches!(
+        command,
+        Command::Egodyn {
+            what: EgodynCommand::Train { .. }
+        }
+    ) {
+        dynadreamer_train::pin_gemm_threads(
+            std::thread::available_parallelism().map_or(1, |n| n.get()),
+        );
+    }
+    match command {
         Command::Fleet { json } => {
             if json {
                 println!(
@@ -675,6 +689,7 @@ fn egodyn(what: EgodynCommand) -> Result<()> {
             preset,
             updates,
             seed,
+            sets,
             out,
         } => {
             let variant = Variant::parse(&variant).map_err(anyhow::Error::msg)?;
@@ -684,6 +699,7 @@ fn egodyn(what: EgodynCommand) -> Result<()> {
                 &preset,
                 updates,
                 seed,
+                &sets,
                 Path::new(&out),
             )?;
             println!(

@@ -133,38 +133,47 @@ impl TrainConfig {
         toml::from_str(text).context("config")
     }
 
-    /// Applies `key=value` overrides (`wm.layers=2`, `run.scenario="highway"`): the key must
-    /// exist and the value must have its type (an integer where a float is expected is fine).
+    /// Applies `key=value` overrides (`wm.layers=2`, `run.scenario="highway"`): see
+    /// [`with_overrides`].
     pub fn with_overrides(&self, sets: &[String]) -> Result<Self> {
-        let mut root = toml::Value::try_from(self)?;
-        for set in sets {
-            let (key, raw) = set
-                .split_once('=')
-                .with_context(|| format!("`--set {set}`: expected key=value"))?;
-            let (key, raw) = (key.trim(), raw.trim());
-            let mut slot = &mut root;
-            for part in key.split('.') {
-                slot = slot
-                    .as_table_mut()
-                    .and_then(|t| t.get_mut(part))
-                    .with_context(|| format!("unknown config key `{key}`"))?;
-            }
-            let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
-                .ok()
-                .and_then(|mut t| t.remove("v"))
-                .unwrap_or_else(|| toml::Value::String(raw.to_string()));
-            let value = match (&*slot, parsed) {
-                (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
-                (old, new) if std::mem::discriminant(old) == std::mem::discriminant(&new) => new,
-                (old, _) => bail!(
-                    "config key `{key}` expects a {}, got `{raw}`",
-                    old.type_str()
-                ),
-            };
-            *slot = value;
-        }
-        root.try_into().context("config after --set")
+        with_overrides(self, sets)
     }
+}
+
+/// Applies `key=value` overrides to any config (dotted keys for nested tables): the key must
+/// exist and the value must have its type (an integer where a float is expected is fine).
+pub fn with_overrides<T>(config: &T, sets: &[String]) -> Result<T>
+where
+    T: Serialize + serde::de::DeserializeOwned,
+{
+    let mut root = toml::Value::try_from(config)?;
+    for set in sets {
+        let (key, raw) = set
+            .split_once('=')
+            .with_context(|| format!("`--set {set}`: expected key=value"))?;
+        let (key, raw) = (key.trim(), raw.trim());
+        let mut slot = &mut root;
+        for part in key.split('.') {
+            slot = slot
+                .as_table_mut()
+                .and_then(|t| t.get_mut(part))
+                .with_context(|| format!("unknown config key `{key}`"))?;
+        }
+        let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+        let value = match (&*slot, parsed) {
+            (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
+            (old, new) if std::mem::discriminant(old) == std::mem::discriminant(&new) => new,
+            (old, _) => bail!(
+                "config key `{key}` expects a {}, got `{raw}`",
+                old.type_str()
+            ),
+        };
+        *slot = value;
+    }
+    root.try_into().context("config after --set")
 }
 
 /// The world model's ψ source and the agent's inputs for a variant.

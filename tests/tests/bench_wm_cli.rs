@@ -54,7 +54,7 @@ fn train_offline_runs_on_logged_bev_episodes_with_psi_from_an_egodyn_run() {
     let data = dir.join("d.safetensors");
     egodyn_cmd::collect_cmd(4, &data, 9, Some(64)).unwrap();
     let ego = dir.join("ego");
-    egodyn_cmd::train_cmd(&data, Variant::Full, "smoke", Some(2), 0, &ego).unwrap();
+    egodyn_cmd::train_cmd(&data, Variant::Full, "smoke", Some(2), 0, &[], &ego).unwrap();
     // A variant that reads ψ without an ego-dynamics run is an error naming the flag.
     let err = wm_cmd::train_offline(
         &data,

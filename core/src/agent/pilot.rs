@@ -155,6 +155,11 @@ pub struct Driver {
 }
 
 impl Driver {
+    /// The step-by-step identifier's window of this episode.
+    pub fn identifier(&self) -> &OnlineIdentifier {
+        &self.identifier
+    }
+
     pub fn new(width: usize, device: &Device) -> Result<Self> {
         Ok(Self {
             cache: KvCache::new(),

@@ -68,23 +68,71 @@ impl Default for Exploration {
 }
 
 /// Drives `episodes` episodes (seeds `seed`, `seed + 1`, …; even ones urban, odd ones highway)
-/// with the expert plus exploration noise, recording the BEV at `bev` pixels if given;
-/// `on_episode` sees each finished episode index.
+/// with the expert plus exploration noise, recording the BEV at `bev` pixels if given, on
+/// `threads` worker threads; `on_episode` sees each finished episode index (in any order).
+/// Each episode draws its noise from its own seed, so the dataset (kept in episode order) does
+/// not depend on the number of threads.
 pub fn collect(
     vehicle: &VehicleChoice,
     episodes: usize,
     seed: u64,
     exploration: Exploration,
     bev: Option<usize>,
-    mut on_episode: impl FnMut(usize),
+    threads: usize,
+    on_episode: impl Fn(usize) + Sync,
 ) -> std::result::Result<Dataset, EnvError> {
-    let mut envs = Vec::new();
-    for scenario in [Scenario::Urban, Scenario::Highway] {
-        let mut config = EnvConfig::new(scenario);
-        config.render = bev.is_some();
-        config.bev_size = bev.unwrap_or(64);
-        envs.push(DrivingEnv::new(config)?);
+    let threads = threads.clamp(1, episodes.max(1));
+    let worker = |first: usize| -> std::result::Result<Vec<(usize, Dataset)>, EnvError> {
+        let mut envs = Vec::new();
+        for scenario in [Scenario::Urban, Scenario::Highway] {
+            let mut config = EnvConfig::new(scenario);
+            config.render = bev.is_some();
+            config.bev_size = bev.unwrap_or(64);
+            envs.push(DrivingEnv::new(config)?);
+        }
+        let mut done = Vec::new();
+        for episode in (first..episodes).step_by(threads) {
+            let env = &mut envs[episode % 2];
+            let data = collect_episode(env, vehicle, seed + episode as u64, exploration, bev)?;
+            on_episode(episode);
+            done.push((episode, data));
+        }
+        Ok(done)
+    };
+    let mut parts = if threads == 1 {
+        worker(0)?
+    } else {
+        let results: Vec<_> = std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..threads)
+                .map(|w| scope.spawn(move || worker(w)))
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("collect worker panicked"))
+                .collect()
+        });
+        let mut all = Vec::new();
+        for r in results {
+            all.extend(r?);
+        }
+        all
+    };
+    parts.sort_by_key(|(episode, _)| *episode);
+    let mut data = Dataset::with_frames(bev.unwrap_or(0));
+    for (_, part) in parts {
+        data.append(part);
     }
+    Ok(data)
+}
+
+/// One episode of [`collect`] on `env`, from reset seed `seed`.
+fn collect_episode(
+    env: &mut DrivingEnv,
+    vehicle: &VehicleChoice,
+    seed: u64,
+    exploration: Exploration,
+    bev: Option<usize>,
+) -> std::result::Result<Dataset, EnvError> {
     let options = ResetOptions {
         vehicle: vehicle.clone(),
         randomise: true,
@@ -92,38 +140,30 @@ pub fn collect(
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe90d_11a5);
     let keep = libm::exp(-crate::sim::chassis::STEP_DT / exploration.correlation_time);
     let drive = libm::sqrt(1.0 - keep * keep);
-    let mut data = Dataset {
-        frame_size: bev.unwrap_or(0),
-        ..Dataset::default()
-    };
-    for episode in 0..episodes {
-        let env = &mut envs[episode % 2];
-        let (obs, info) = env.reset(seed + episode as u64, &options)?;
-        let mut frame = obs.bev;
-        let mut expert = Expert::new();
-        let mut state = info.ego.to_array().map(|x| x as f32);
-        let mut noise = [0.0f64; 2];
-        loop {
-            let a = expert.act(env);
-            noise[0] = keep * noise[0] + drive * exploration.throttle_std * normal(&mut rng);
-            noise[1] = keep * noise[1] + drive * exploration.steer_std * normal(&mut rng);
-            let action = [
-                (a.acc() + noise[0]).clamp(-1.0, 1.0),
-                (a.steer() + noise[1]).clamp(-1.0, 1.0),
-            ];
-            let step = env.step(action)?;
-            data.record_step(state, action.map(|x| x as f32), step.reward as f32, &frame);
-            frame = step.obs.bev;
-            state = step.info.ego.to_array().map(|x| x as f32);
-            if let Some(end) = step.info.end {
-                let scenario = env.config.scenario.name();
-                data.end_episode(state, &frame, end, &info.theta, &info.vehicle, scenario);
-                break;
-            }
+    let mut data = Dataset::with_frames(bev.unwrap_or(0));
+    let (obs, info) = env.reset(seed, &options)?;
+    let mut frame = obs.bev;
+    let mut expert = Expert::new();
+    let mut state = info.ego.to_array().map(|x| x as f32);
+    let mut noise = [0.0f64; 2];
+    loop {
+        let a = expert.act(env);
+        noise[0] = keep * noise[0] + drive * exploration.throttle_std * normal(&mut rng);
+        noise[1] = keep * noise[1] + drive * exploration.steer_std * normal(&mut rng);
+        let action = [
+            (a.acc() + noise[0]).clamp(-1.0, 1.0),
+            (a.steer() + noise[1]).clamp(-1.0, 1.0),
+        ];
+        let step = env.step(action)?;
+        data.record_step(state, action.map(|x| x as f32), step.reward as f32, &frame);
+        frame = step.obs.bev;
+        state = step.info.ego.to_array().map(|x| x as f32);
+        if let Some(end) = step.info.end {
+            let scenario = env.config.scenario.name();
+            data.end_episode(state, &frame, end, &info.theta, &info.vehicle, scenario);
+            return Ok(data);
         }
-        on_episode(episode);
     }
-    Ok(data)
 }
 
 fn data_error(message: String) -> candle_core::Error {
@@ -210,6 +250,27 @@ impl Dataset {
             e.start -= drop_steps;
         }
         self.index();
+        self.revision += 1;
+    }
+
+    /// Appends the closed episodes of `other` (recorded at the same frame size) after this
+    /// dataset's steps.
+    pub fn append(&mut self, other: Dataset) {
+        debug_assert_eq!(self.frame_size, other.frame_size);
+        let offset = self.states.len();
+        let first = self.episodes.len() as u32;
+        self.states.extend(other.states);
+        self.actions.extend(other.actions);
+        self.rewards.extend(other.rewards);
+        self.valid.extend(other.valid);
+        self.frames.extend(other.frames);
+        self.episode_of
+            .extend(other.episode_of.iter().map(|e| e + first));
+        self.episodes
+            .extend(other.episodes.into_iter().map(|mut e| {
+                e.start += offset;
+                e
+            }));
         self.revision += 1;
     }
 

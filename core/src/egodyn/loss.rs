@@ -34,13 +34,15 @@ pub struct Losses {
 
 impl EgoDynamics {
     /// Open-loop predictions x̂_{t+1..t+H} (batch, H, 6) from the origins of `batch`, each
-    /// step fed the previous prediction detached from the graph.
+    /// step fed the previous prediction detached from the graph and the executed actions.
     pub fn rollout(&self, encoded: &Encoded, batch: &Batch, horizon: usize) -> Result<Tensor> {
         let mut state = batch.origin.clone();
+        let mut recent = self.recent_actions(&batch.window_actions)?;
         let mut out = Vec::with_capacity(horizon);
         for k in 0..horizon {
             let action = batch.actions.narrow(1, k, 1)?.squeeze(1)?;
-            let next = self.predict(&encoded.psi, &state, &action, &encoded.theta_hat)?;
+            let next = self.predict(&encoded.psi, &state, &action, &recent, &encoded.theta_hat)?;
+            recent = recent.after(&action)?;
             state = next.detach();
             out.push(next);
         }

@@ -108,6 +108,16 @@ pub struct EgoDynConfig {
     /// Global-norm gradient clip.
     pub grad_clip: f64,
     pub seed: u64,
+    /// H: the executed actions a_{t−H} … a_{t−1} before a_t that the residual also reads (0 in
+    /// the paper). They carry the actuator state (steering, drivetrain and brake lags) that x_t
+    /// does not, and are exact in an open-loop rollout, where x̂ is not.
+    #[serde(default)]
+    pub action_history: usize,
+    /// The residual reads only the velocities (vx, vy, ω) of x_t, not its accelerations (the
+    /// ODE reads only those too): in a rollout the predicted accelerations are the least
+    /// accurate part of x̂, and with the action history they add little at one step.
+    #[serde(default)]
+    pub residual_velocities_only: bool,
 }
 
 impl EgoDynConfig {
@@ -131,6 +141,8 @@ impl EgoDynConfig {
             updates: 6000,
             grad_clip: 10.0,
             seed: 0,
+            action_history: 0,
+            residual_velocities_only: false,
         }
     }
 
@@ -316,6 +328,12 @@ impl EgoDynamics {
         params: Params,
         device: &Device,
     ) -> Result<Self> {
+        if config.action_history > config.window {
+            return Err(candle_core::Error::Msg(format!(
+                "ego-dynamics config: action_history {} exceeds the window {}",
+                config.action_history, config.window
+            )));
+        }
         let encoder = encoder::Encoder::new(&params.pp("encoder"), &config)?;
         let predictor = predictor::Predictor::new(&params.pp("predictor"), &config, &norm)?;
         Ok(Self {
@@ -376,15 +394,49 @@ impl EgoDynamics {
         self.encoder.encode(states, actions, theta, &self.norm)
     }
 
-    /// One predictor step x̂_{t+1} = f(ψ, x_t, a_t; θ̂) for (batch, 6) states, (batch, 2) actions.
+    /// One predictor step x̂_{t+1} = f(ψ, x_t, a_t, a_{t−H..t−1}; θ̂) for (batch, 6) states,
+    /// (batch, 2) actions and the [`RecentActions`] before a_t.
     pub fn predict(
         &self,
         psi: &Tensor,
         state: &Tensor,
         action: &Tensor,
+        recent: &RecentActions,
         theta: &Tensor,
     ) -> Result<Tensor> {
         self.predictor
-            .forward(psi, state, action, theta, &self.norm, &self.config)
+            .forward(psi, state, action, recent, theta, &self.norm, &self.config)
+    }
+
+    /// The last `action_history` actions of windows (batch, K, 2): those before a_t when the
+    /// window ends at x_t (it pairs x_t with a_{t−1}).
+    pub fn recent_actions(&self, window_actions: &Tensor) -> Result<RecentActions> {
+        let h = self.config.action_history;
+        if h == 0 {
+            return Ok(RecentActions(None));
+        }
+        let k = window_actions.dim(1)?;
+        Ok(RecentActions(Some(window_actions.narrow(1, k - h, h)?)))
+    }
+}
+
+/// The H executed actions before the current one, (batch, H, 2) oldest first; empty when the
+/// predictor reads none (`action_history` = 0).
+#[derive(Clone, Debug)]
+pub struct RecentActions(pub Option<Tensor>);
+
+impl RecentActions {
+    /// The recent actions one step later, once `action` (batch, 2) has been executed.
+    pub fn after(&self, action: &Tensor) -> Result<Self> {
+        Ok(Self(match &self.0 {
+            None => None,
+            Some(recent) => {
+                let h = recent.dim(1)?;
+                Some(Tensor::cat(
+                    &[recent.narrow(1, 1, h - 1)?, action.unsqueeze(1)?],
+                    1,
+                )?)
+            }
+        }))
     }
 }

@@ -81,6 +81,17 @@ impl OnlineIdentifier {
     }
 }
 
+impl OnlineIdentifier {
+    /// The window's actions (1, K, 2), oldest first (a_{t−1} last); None before the first push.
+    pub fn window_actions(&self, device: &candle_core::Device) -> Result<Option<Tensor>> {
+        if self.pairs.is_empty() {
+            return Ok(None);
+        }
+        let flat: Vec<f32> = self.pairs.iter().flat_map(|(_, a)| *a).collect();
+        Tensor::from_vec(flat, (1, self.pairs.len(), ACTION_DIM), device).map(Some)
+    }
+}
+
 /// The batched ego-dynamics state of an imagination rollout.
 #[derive(Clone, Debug)]
 pub struct ImaginedContext {
@@ -123,8 +134,9 @@ impl EgoDynamics {
         alive: Option<&Tensor>,
     ) -> Result<ImaginedContext> {
         let (_batch, k, _s) = ctx.states.dims3()?;
+        let recent = self.recent_actions(&ctx.actions)?;
         let next = self
-            .predict(&ctx.psi, &ctx.state, action, &ctx.theta_hat)?
+            .predict(&ctx.psi, &ctx.state, action, &recent, &ctx.theta_hat)?
             .detach();
         let slide = |w: &Tensor, x: &Tensor| -> Result<Tensor> {
             Tensor::cat(&[w.narrow(1, 1, k - 1)?, x.unsqueeze(1)?], 1)

@@ -8,7 +8,10 @@ use candle_core::{Result, Tensor, D};
 
 use super::ode::{bicycle_step, OdeParams};
 use super::tire::NeuralTire;
-use super::{EgoDynConfig, Normaliser, ACTION_DIM, STATE_DIM};
+use super::{EgoDynConfig, Normaliser, RecentActions, ACTION_DIM, STATE_DIM};
+
+/// The velocity components (vx, vy, ω) of x.
+const VELOCITIES: [usize; 3] = [0, 1, 4];
 use crate::nn::{Activation, Mlp, Params};
 
 pub struct Predictor {
@@ -28,10 +31,15 @@ impl Predictor {
         } else {
             None
         };
+        let state_inputs = if config.residual_velocities_only {
+            VELOCITIES.len()
+        } else {
+            STATE_DIM
+        };
         let residual = Mlp::new(
             &p.pp("residual"),
             &[
-                config.context + STATE_DIM + ACTION_DIM,
+                config.context + state_inputs + ACTION_DIM * (1 + config.action_history),
                 config.head_hidden,
                 config.head_hidden,
                 STATE_DIM,
@@ -63,19 +71,37 @@ impl Predictor {
         }
     }
 
-    /// x̂_{t+1} for ψ (batch, |ψ|), x_t (batch, 6), a_t (batch, 2), θ̂ (batch, 7).
+    /// x̂_{t+1} for ψ (batch, |ψ|), x_t (batch, 6), a_t (batch, 2), the recent actions
+    /// (batch, H, 2) and θ̂ (batch, 7).
+    #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
         psi: &Tensor,
         state: &Tensor,
         action: &Tensor,
+        recent: &RecentActions,
         theta: &Tensor,
         norm: &Normaliser,
         config: &EgoDynConfig,
     ) -> Result<Tensor> {
+        let (batch, _s) = state.dims2()?;
         let scale = norm.state_scale_tensor(state.device())?;
         let base = self.physics(state, action, theta, config)?;
-        let input = Tensor::cat(&[psi, &state.broadcast_div(&scale)?, action], D::Minus1)?;
+        let normed = state.broadcast_div(&scale)?;
+        let normed = if config.residual_velocities_only {
+            let columns: Vec<Tensor> = VELOCITIES
+                .iter()
+                .map(|&c| normed.narrow(1, c, 1))
+                .collect::<Result<_>>()?;
+            Tensor::cat(&columns, 1)?
+        } else {
+            normed
+        };
+        let mut inputs = vec![psi.clone(), normed, action.clone()];
+        if let Some(recent) = &recent.0 {
+            inputs.push(recent.reshape((batch, ()))?);
+        }
+        let input = Tensor::cat(&inputs, D::Minus1)?;
         base + self.residual.forward(&input)?.broadcast_mul(&scale)?
     }
 }
