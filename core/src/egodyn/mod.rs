@@ -147,15 +147,13 @@ impl EgoDynConfig {
     }
 
     /// The paper's sizes with an update budget that trains in under 30 minutes here, and the
-    /// predictor and loss weight that measured best here (results/egodyn/README.md, session 9):
-    /// the residual reads the last 3 executed actions and only the velocities of x_t, and
-    /// α_param is 0.3.
+    /// predictor that measured better here (results/egodyn/README.md, session 9): the residual
+    /// reads the last 3 executed actions and only the velocities of x_t.
     pub fn cpu() -> Self {
         Self {
             updates: 4500,
             action_history: 3,
             residual_velocities_only: true,
-            alpha_param: 0.3,
             ..Self::paper()
         }
     }
