@@ -95,6 +95,8 @@ pub struct Models {
     /// None: the expert drives (and the world model only imagines).
     pub actor: Option<Actor>,
     pub ego: Option<EgoDynamics>,
+    /// The tokenizer's first decoder layer transposed, for decoding sampled latents.
+    pub decoder_columns: Vec<f32>,
 }
 
 fn load(bytes: &[u8], what: &str) -> Result<HashMap<String, Tensor>> {
@@ -155,7 +157,9 @@ impl Models {
             }
             _ => None,
         };
+        let decoder_columns = world.tokenizer.from_latent_columns()?;
         Ok(Self {
+            decoder_columns,
             card,
             wm: world,
             actor,
@@ -445,7 +449,11 @@ impl Session {
         let (imagined, imagined_latents) = match (latents.is_empty(), self.decode_inline) {
             (true, _) => (Vec::new(), Vec::new()),
             (false, true) => (
-                decode_frames(&m.wm.tokenizer, &Tensor::cat(&latents, 0)?)?,
+                decode_frames(
+                    &m.wm.tokenizer,
+                    &Tensor::cat(&latents, 0)?.flatten_all()?.to_vec1::<f32>()?,
+                    &m.decoder_columns,
+                )?,
                 Vec::new(),
             ),
             (false, false) => (
@@ -484,8 +492,8 @@ impl Session {
 }
 
 /// Latents (count, latent) to RGB u8 frames (side × side × 3 each), in one decoder batch.
-fn decode_frames(tokenizer: &Tokenizer, latents: &Tensor) -> Result<Vec<Vec<u8>>> {
-    let frames = tokenizer.decode(latents)?;
+fn decode_frames(tokenizer: &Tokenizer, latents: &[f32], columns: &[f32]) -> Result<Vec<Vec<u8>>> {
+    let frames = tokenizer.decode_sampled(latents, columns)?;
     let side = tokenizer.config.image;
     let rgb = frames
         .clamp(0f32, 1f32)?
@@ -502,14 +510,17 @@ fn decode_frames(tokenizer: &Tokenizer, latents: &Tensor) -> Result<Vec<Vec<u8>>
 /// (the page runs it in its own workers).
 pub struct FrameDecoder {
     tokenizer: Tokenizer,
+    columns: Vec<f32>,
 }
 
 impl FrameDecoder {
     /// The tokenizer of exported world-model weights (`wm.safetensors`) built as `card` says.
     pub fn from_bytes(card: &ModelCard, wm: &[u8]) -> Result<Self> {
         let params = Params::loaded(load(wm, "world-model")?, &Device::Cpu);
+        let tokenizer = Tokenizer::new(&params.pp("tokenizer"), card.wm.tokenizer.clone())?;
         Ok(Self {
-            tokenizer: Tokenizer::new(&params.pp("tokenizer"), card.wm.tokenizer.clone())?,
+            columns: tokenizer.from_latent_columns()?,
+            tokenizer,
         })
     }
 
@@ -522,10 +533,6 @@ impl FrameDecoder {
                 latents.len()
             ));
         }
-        let count = latents.len() / width;
-        decode_frames(
-            &self.tokenizer,
-            &Tensor::from_slice(latents, (count, width), &Device::Cpu)?,
-        )
+        decode_frames(&self.tokenizer, latents, &self.columns)
     }
 }

@@ -210,6 +210,61 @@ impl Linear {
         Self::custom(p, inputs, outputs, Init::Zeros, Init::Values(bias))
     }
 
+    /// y = x Wᵀ + b for rows x (rows, inputs) that are one-hot in each of `groups` equal
+    /// blocks (a categorical sample): the sum of the selected weight columns, `groups` of
+    /// `inputs` per row, scaled by the selected values. `columns` is Wᵀ as (inputs, outputs)
+    /// floats (see [`Linear::transposed_weight`]). None when a row is not such a sample: the
+    /// caller takes the dense product.
+    pub fn forward_one_hot(
+        &self,
+        x: &[f32],
+        groups: usize,
+        columns: &[f32],
+    ) -> Result<Option<Tensor>> {
+        let (outputs, inputs) = self.weight.dims2()?;
+        if groups == 0 || !inputs.is_multiple_of(groups) || !x.len().is_multiple_of(inputs) {
+            return Ok(None);
+        }
+        let classes = inputs / groups;
+        let rows = x.len() / inputs;
+        let bias = self.bias.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+        let mut y = Vec::with_capacity(rows * outputs);
+        for row in x.chunks(inputs) {
+            let start = y.len();
+            y.extend_from_slice(&bias);
+            let out = &mut y[start..];
+            for (g, block) in row.chunks(classes).enumerate() {
+                let mut hot = None;
+                for (c, &v) in block.iter().enumerate() {
+                    if v != 0.0 {
+                        if hot.is_some() {
+                            return Ok(None);
+                        }
+                        hot = Some((c, v));
+                    }
+                }
+                let Some((c, v)) = hot else {
+                    return Ok(None);
+                };
+                let column = &columns[(g * classes + c) * outputs..][..outputs];
+                for (o, w) in out.iter_mut().zip(column) {
+                    *o += v * w;
+                }
+            }
+        }
+        Tensor::from_vec(y, (rows, outputs), self.weight.device()).map(Some)
+    }
+
+    /// Wᵀ as (inputs, outputs) row-major floats, for [`Linear::forward_one_hot`].
+    pub fn transposed_weight(&self) -> Result<Vec<f32>> {
+        self.weight
+            .to_dtype(DType::F32)?
+            .t()?
+            .contiguous()?
+            .flatten_all()?
+            .to_vec1::<f32>()
+    }
+
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         let inputs = dims[dims.len() - 1];

@@ -347,6 +347,65 @@ fn tokenizer_shapes_at_64_and_128() {
 }
 
 #[test]
+fn decoding_sampled_latents_by_their_columns_equals_the_dense_decode() {
+    use dynadreamer_core::wm::tokenizer::{Tokenizer, TokenizerConfig};
+    let params = Params::seeded(3, &Device::Cpu);
+    let config = TokenizerConfig {
+        image: 64,
+        channels: 4,
+        groups: 32,
+        classes: 32,
+    };
+    let tok = Tokenizer::new(&params, config).unwrap();
+    let columns = tok.from_latent_columns().unwrap();
+    let logits = tok.encode(&bev_batch(64, 3)).unwrap();
+    let probs = candle_nn::ops::softmax_last_dim(&logits).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let sample = straight_through_sample(&probs, &mut rng)
+        .unwrap()
+        .flatten_from(1)
+        .unwrap();
+    let floats = sample.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let dense = tok
+        .decode(&sample)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let by_columns = tok
+        .decode_sampled(&floats, &columns)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let worst = dense
+        .iter()
+        .zip(&by_columns)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-5, "largest difference {worst}");
+    // Probabilities are not one-hot: the dense path, bit for bit.
+    let soft = probs.flatten_from(1).unwrap();
+    let soft_floats = soft.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(
+        tok.decode_sampled(&soft_floats, &columns)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap(),
+        tok.decode(&soft)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    );
+}
+
+#[test]
 fn tokenizer_overfits_a_tiny_batch_through_straight_through_samples() {
     use dynadreamer_core::wm::tokenizer::{Tokenizer, TokenizerConfig};
     let params = Params::seeded(2, &Device::Cpu);

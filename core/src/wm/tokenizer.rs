@@ -163,10 +163,42 @@ impl Tokenizer {
 
     /// Images (batch, 3, H, W) decoded from latents (batch, groups·classes).
     pub fn decode(&self, latent: &Tensor) -> Result<Tensor> {
-        let batch = latent.dim(0)?;
+        self.decode_from(&self.from_latent.forward(latent)?)
+    }
+
+    /// [`Tokenizer::decode`] for sampled latents given as floats, one-hot in each group (as a
+    /// straight-through sample is): the first layer adds 32 of its 1,024 weight columns per
+    /// frame instead of multiplying by all of them, with `columns` = its weight transposed
+    /// ([`Tokenizer::from_latent_columns`]). Latents that are not one-hot take the dense path.
+    /// Inference only (no gradient reaches the first layer).
+    pub fn decode_sampled(&self, latents: &[f32], columns: &[f32]) -> Result<Tensor> {
+        let width = self.config.latent();
+        match self
+            .from_latent
+            .forward_one_hot(latents, self.config.groups, columns)?
+        {
+            Some(pre) => self.decode_from(&pre),
+            None => {
+                let rows = latents.len() / width;
+                self.decode(&Tensor::from_slice(
+                    latents,
+                    (rows, width),
+                    &candle_core::Device::Cpu,
+                )?)
+            }
+        }
+    }
+
+    /// The first decoder layer's weight transposed, for [`Tokenizer::decode_sampled`].
+    pub fn from_latent_columns(&self) -> Result<Vec<f32>> {
+        self.from_latent.transposed_weight()
+    }
+
+    /// The decoder after its first linear layer's product: silu, reshape, transposed convs.
+    fn decode_from(&self, pre: &Tensor) -> Result<Tensor> {
+        let batch = pre.dim(0)?;
         let top = self.config.channels << (self.config.layers() - 1);
-        let mut x = silu_with(&self.from_latent.forward(latent)?, self.kernels)?
-            .reshape((batch, top, 4, 4))?;
+        let mut x = silu_with(pre, self.kernels)?.reshape((batch, top, 4, 4))?;
         for (i, conv) in self.decoder.iter().enumerate() {
             let last = i + 1 == self.decoder.len();
             x = conv.forward(&x, if last { Post::Linear } else { Post::Silu })?;
