@@ -95,8 +95,9 @@ pub struct Models {
     /// None: the expert drives (and the world model only imagines).
     pub actor: Option<Actor>,
     pub ego: Option<EgoDynamics>,
-    /// The tokenizer's first decoder layer transposed, for decoding sampled latents.
-    pub decoder_columns: Vec<f32>,
+    /// The tokenizer's first decoder layer transposed, made at the first inline decode (a
+    /// session whose frames are decoded in other workers never needs it).
+    decoder_columns: std::sync::OnceLock<Vec<f32>>,
 }
 
 fn load(bytes: &[u8], what: &str) -> Result<HashMap<String, Tensor>> {
@@ -157,9 +158,8 @@ impl Models {
             }
             _ => None,
         };
-        let decoder_columns = world.tokenizer.from_latent_columns()?;
         Ok(Self {
-            decoder_columns,
+            decoder_columns: std::sync::OnceLock::new(),
             card,
             wm: world,
             actor,
@@ -446,20 +446,25 @@ impl Session {
                 .map_or_else(Vec::new, |out| out.latents),
         };
         lap(&mut timing.imagine);
-        let (imagined, imagined_latents) = match (latents.is_empty(), self.decode_inline) {
-            (true, _) => (Vec::new(), Vec::new()),
-            (false, true) => (
-                decode_frames(
-                    &m.wm.tokenizer,
-                    &Tensor::cat(&latents, 0)?.flatten_all()?.to_vec1::<f32>()?,
-                    &m.decoder_columns,
-                )?,
-                Vec::new(),
-            ),
-            (false, false) => (
-                Vec::new(),
-                Tensor::cat(&latents, 0)?.flatten_all()?.to_vec1()?,
-            ),
+        let (imagined, imagined_latents) = if latents.is_empty() {
+            (Vec::new(), Vec::new())
+        } else {
+            let floats = Tensor::cat(&latents, 0)?.flatten_all()?.to_vec1::<f32>()?;
+            if self.decode_inline {
+                let columns = match m.decoder_columns.get() {
+                    Some(c) => c,
+                    None => {
+                        let c = m.wm.tokenizer.from_latent_columns()?;
+                        m.decoder_columns.get_or_init(|| c)
+                    }
+                };
+                (
+                    decode_frames(&m.wm.tokenizer, &floats, columns)?,
+                    Vec::new(),
+                )
+            } else {
+                (Vec::new(), floats)
+            }
         };
         lap(&mut timing.decode);
         let bev = std::mem::take(&mut self.obs.bev);

@@ -79,16 +79,14 @@ impl OnlineIdentifier {
             theta_hat: std::array::from_fn(|i| theta[i]),
         })
     }
-}
 
-impl OnlineIdentifier {
-    /// The window's actions (1, K, 2), oldest first (a_{t−1} last); None before the first push.
+    /// The window's actions (1, K, 2), oldest first (a_{t−1} last), as the last push left them
+    /// in its scratch buffer; None before the first push.
     pub fn window_actions(&self, device: &candle_core::Device) -> Result<Option<Tensor>> {
         if self.pairs.is_empty() {
             return Ok(None);
         }
-        let flat: Vec<f32> = self.pairs.iter().flat_map(|(_, a)| *a).collect();
-        Tensor::from_vec(flat, (1, self.pairs.len(), ACTION_DIM), device).map(Some)
+        Tensor::from_slice(&self.actions, (1, self.pairs.len(), ACTION_DIM), device).map(Some)
     }
 }
 
