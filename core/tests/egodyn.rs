@@ -282,38 +282,82 @@ fn no_gradient_crosses_the_detached_rollout_steps() {
 
 #[test]
 fn parameter_head_stays_inside_its_bounds_for_any_input() {
-    let m = model(Variant::Full);
-    let n = m.config.context;
-    let norm = &m.norm;
-    for scale in [0.0f32, 1.0, 1e3, 1e8] {
-        let psi =
-            (Tensor::randn(0f32, 1.0, (64, n), &Device::Cpu).unwrap() * scale as f64).unwrap();
-        let theta = m
-            .encoder
-            .parameters(&psi, norm)
-            .unwrap()
-            .to_vec2::<f32>()
-            .unwrap();
-        for t in theta {
+    for iz_from_dynamic_index in [false, true] {
+        let config = EgoDynConfig {
+            iz_from_dynamic_index,
+            ..EgoDynConfig::smoke()
+        };
+        let m = EgoDynamics::new(config, Normaliser::from_fleet(SCALE), &Device::Cpu).unwrap();
+        let n = m.config.context;
+        let (lo, hi) = m.theta_range();
+        for scale in [0.0f32, 1.0, 1e3, 1e8] {
+            let psi =
+                (Tensor::randn(0f32, 1.0, (64, n), &Device::Cpu).unwrap() * scale as f64).unwrap();
+            let theta = m
+                .encoder
+                .parameters(&psi, &m.norm)
+                .unwrap()
+                .to_vec2::<f32>()
+                .unwrap();
+            for t in theta {
+                for k in 0..THETA_DIM {
+                    assert!(
+                        t[k].is_finite() && t[k] >= lo[k] * 0.9999 && t[k] <= hi[k] * 1.0001,
+                        "θ̂[{k}] = {} outside [{}, {}] (dynamic index {iz_from_dynamic_index})",
+                        t[k],
+                        lo[k],
+                        hi[k]
+                    );
+                }
+            }
+        }
+        // Both zero-shot vehicles lie inside the head's range.
+        for name in ["Fusorosa", "Microlino"] {
+            let th = theta_of(name);
             for k in 0..THETA_DIM {
-                let lo = norm.theta_nom[k] * (-norm.theta_bound[k]).exp();
-                let hi = norm.theta_nom[k] * norm.theta_bound[k].exp();
                 assert!(
-                    t[k].is_finite() && t[k] >= lo * 0.9999 && t[k] <= hi * 1.0001,
-                    "θ̂[{k}] = {} outside [{lo}, {hi}]",
-                    t[k]
+                    th[k] > lo[k] && th[k] < hi[k],
+                    "{name} θ[{k}] outside the bounds"
                 );
             }
         }
     }
-    // Both zero-shot vehicles lie inside the head's range.
-    for name in ["Fusorosa", "Microlino"] {
-        let th = theta_of(name);
-        for k in 0..THETA_DIM {
-            let r = (th[k] / norm.theta_nom[k]).ln().abs();
-            assert!(r < norm.theta_bound[k], "{name} θ[{k}] outside the bounds");
-        }
+}
+
+#[test]
+fn the_dynamic_index_head_gives_iz_as_k_times_m_lf_lr_with_k_inside_its_band() {
+    let config = EgoDynConfig {
+        iz_from_dynamic_index: true,
+        ..EgoDynConfig::smoke()
+    };
+    let m = EgoDynamics::new(config, Normaliser::from_fleet(SCALE), &Device::Cpu).unwrap();
+    let nom = m.norm.theta_nom;
+    let k_nom = nom[1] / (nom[0] * nom[2] * nom[3]);
+    // The fleet builds I_z = m·lf·lr, so the geometric means give k_nom = 1.
+    assert!((k_nom - 1.0).abs() < 1e-4, "k_nom = {k_nom}");
+    let psi =
+        (Tensor::randn(0f32, 1.0, (256, m.config.context), &Device::Cpu).unwrap() * 30.0).unwrap();
+    let theta = m
+        .encoder
+        .parameters(&psi, &m.norm)
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap();
+    let band = dynadreamer_core::egodyn::encoder::DYNAMIC_INDEX_BOUND.exp();
+    let mut spread = (f32::MAX, f32::MIN);
+    for t in theta {
+        let k = t[1] / (t[0] * t[2] * t[3]) / k_nom;
+        assert!(
+            k >= 0.9999 / band && k <= band * 1.0001,
+            "k = {k} outside [1/{band}, {band}]"
+        );
+        spread = (spread.0.min(k), spread.1.max(k));
     }
+    // Large random ψ saturates the tanh both ways: k reaches both ends of its band.
+    assert!(
+        spread.0 < 0.75 && spread.1 > 1.35,
+        "k spans only {spread:?}"
+    );
 }
 
 #[test]
@@ -607,6 +651,46 @@ fn the_rollout_slides_the_executed_actions_into_the_recent_ones() {
         .predict(&encoded.psi, &x1, &a1, &recent, &encoded.theta_hat)
         .unwrap();
     assert_ne!(values(&held), values(&x2));
+}
+
+#[test]
+fn the_residual_reads_the_context_age_only_when_told_to_and_the_rollout_counts_it() {
+    let config = EgoDynConfig {
+        action_history: 3,
+        residual_reads_context_age: true,
+        ..EgoDynConfig::smoke()
+    };
+    let m = model_with_live_residual(config.clone());
+    let theta = row(&theta_of("Model3"));
+    let psi = Tensor::randn(0f32, 1.0, (1, config.context), &Device::Cpu).unwrap();
+    let action = row(&[0.3, -0.2]);
+    let state = row(&[12.0, 0.1, 0.5, 1.0, 0.08, 0.2]);
+    let window = Tensor::randn(0f32, 0.5, (1, config.window, 2), &Device::Cpu).unwrap();
+    let fresh = m.recent_actions(&window).unwrap();
+    assert_eq!(fresh.context_age, 0);
+    let later = fresh.after(&action).unwrap().after(&action).unwrap();
+    assert_eq!(later.context_age, 2);
+    let aged = |m: &EgoDynamics, age| {
+        let recent = dynadreamer_core::egodyn::RecentActions {
+            context_age: age,
+            ..fresh.clone()
+        };
+        values(&m.predict(&psi, &state, &action, &recent, &theta).unwrap())
+    };
+    let change: f32 = aged(&m, 0)
+        .iter()
+        .zip(&aged(&m, 3))
+        .map(|(a, b)| (a - b).abs())
+        .sum();
+    assert!(
+        change > 1e-4,
+        "the age changed the prediction by only {change}"
+    );
+    let ageless = model_with_live_residual(EgoDynConfig {
+        residual_reads_context_age: false,
+        ..config
+    });
+    assert_eq!(aged(&ageless, 0), aged(&ageless, 3));
 }
 
 #[test]

@@ -223,7 +223,7 @@ impl Demo {
     pub fn theta_range(&self) -> Vec<f32> {
         match self.models().and_then(|m| m.ego.as_ref()) {
             Some(ego) => {
-                let (lo, hi) = ego.norm.theta_range();
+                let (lo, hi) = ego.theta_range();
                 lo.iter().chain(&hi).copied().collect()
             }
             None => Vec::new(),

@@ -4,6 +4,12 @@
 //! κ = ω / max(v, 1 m/s), F̃x = m̂·ax, F̃y = m̂·ay, M̃z = Îz·ω̇ (each divided by its nominal scale);
 //! a GRU over [x/s; φ_phys; a] gives ψ_t = tanh(W h_K); the head gives
 //! θ̂ = θ_nom · exp(b ⊙ tanh(MLP(ψ))), so θ̂ stays within θ_nom·e^{±b} for any input.
+//!
+//! With `iz_from_dynamic_index` (our deviation, DESIGN.md §4) the head's I_z output is the
+//! dynamic index k = I_z/(m·lf·lr) instead, within k_nom·e^{±ln 1.5}, and Î_z = k̂·m̂·l̂f·l̂r.
+//! The ODE's yaw response fixes l_f·C_f/I_z and l_r·C_r/I_z, and the lateral one C/m, so a free
+//! I_z is a second unidentifiable scale beside the common one of (m, I_z, C_f, C_r); tied to
+//! m̂ through k, it shares the mass's scale and k itself is identifiable.
 
 use candle_core::{Result, Tensor, D};
 
@@ -16,11 +22,18 @@ pub const PHYS_DIM: usize = 6;
 const BETA_SCALE: f64 = 0.1;
 const SPEED_SCALE: f64 = 10.0;
 const CURVATURE_SCALE: f64 = 0.1;
+/// Log bound of the dynamic index k = I_z/(m·lf·lr) around k_nom: passenger cars and trucks
+/// lie within about 0.7-1.3.
+pub const DYNAMIC_INDEX_BOUND: f32 = 0.405_465_1; // ln 1.5
+/// Column of I_z in θ and of m, lf, lr, whose offsets it adds under the dynamic index.
+const IZ: usize = 1;
+const M_LF_LR: [usize; 3] = [0, 2, 3];
 
 pub struct Encoder {
     gru: Gru,
     to_context: Linear,
     head: Option<Mlp>,
+    iz_from_dynamic_index: bool,
 }
 
 impl Encoder {
@@ -46,7 +59,27 @@ impl Encoder {
                 false,
             )?,
             head,
+            iz_from_dynamic_index: config.iz_from_dynamic_index,
         })
+    }
+
+    /// The per-output log bounds of the head's tanh: b, with I_z's replaced by the dynamic
+    /// index's under `iz_from_dynamic_index`.
+    fn output_bounds(&self, norm: &Normaliser) -> [f32; THETA_DIM] {
+        let mut bound = norm.theta_bound;
+        if self.iz_from_dynamic_index {
+            bound[IZ] = DYNAMIC_INDEX_BOUND;
+        }
+        bound
+    }
+
+    /// The largest |ln(θ̂/θ_nom)| the head can give, per parameter.
+    pub fn theta_log_bounds(&self, norm: &Normaliser) -> [f32; THETA_DIM] {
+        let mut bound = self.output_bounds(norm);
+        if self.iz_from_dynamic_index {
+            bound[IZ] += M_LF_LR.iter().map(|&k| bound[k]).sum::<f32>();
+        }
+        bound
     }
 
     /// Eq. `eq:phys-feat` for windows (batch, K, 6) with per-sample θ (batch, 7).
@@ -114,14 +147,28 @@ impl Encoder {
         Ok(Encoded { psi, theta_hat })
     }
 
-    /// The tanh-bounded log-space head: θ̂ = θ_nom · exp(b ⊙ tanh(MLP(ψ))).
+    /// The tanh-bounded log-space head: θ̂ = θ_nom · exp(b ⊙ tanh(MLP(ψ))), with I_z's log
+    /// offset the sum of k's, m's, lf's and lr's under `iz_from_dynamic_index`.
     pub fn parameters(&self, psi: &Tensor, norm: &Normaliser) -> Result<Tensor> {
         let Some(head) = &self.head else {
             let batch = psi.dim(0)?;
             return norm.theta_nom_tensor(psi.device())?.repeat((batch, 1));
         };
-        let bound = Tensor::from_slice(&norm.theta_bound, (1, THETA_DIM), psi.device())?;
-        let log_offset = crate::nn::tanh(&head.forward(psi)?)?.broadcast_mul(&bound)?;
+        let device = psi.device();
+        let bound = Tensor::from_slice(&self.output_bounds(norm), (1, THETA_DIM), device)?;
+        let mut log_offset = crate::nn::tanh(&head.forward(psi)?)?.broadcast_mul(&bound)?;
+        if self.iz_from_dynamic_index {
+            // Column IZ of the mixing matrix gathers k, m, lf and lr; the rest is the identity.
+            let mut mix = [0f32; THETA_DIM * THETA_DIM];
+            for k in 0..THETA_DIM {
+                mix[k * THETA_DIM + k] = 1.0;
+            }
+            for k in M_LF_LR {
+                mix[k * THETA_DIM + IZ] = 1.0;
+            }
+            log_offset =
+                log_offset.matmul(&Tensor::from_slice(&mix, (THETA_DIM, THETA_DIM), device)?)?;
+        }
         log_offset
             .exp()?
             .broadcast_mul(&norm.theta_nom_tensor(psi.device())?)

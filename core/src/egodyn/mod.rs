@@ -118,6 +118,16 @@ pub struct EgoDynConfig {
     /// accurate part of x̂, and with the action history they add little at one step.
     #[serde(default)]
     pub residual_velocities_only: bool,
+    /// The head predicts the dynamic index k = I_z/(m·lf·lr) and Î_z = k̂·m̂·l̂f·l̂r, instead of a
+    /// free I_z (the paper): see [`encoder`].
+    #[serde(default)]
+    pub iz_from_dynamic_index: bool,
+    /// The residual also reads the age of ψ_t and θ̂_t: the steps between the window's end and
+    /// the state it steps from (0 online and in imagination, which re-encode every step; k in
+    /// the k-th step of an open-loop rollout). With the action history it can then carry the
+    /// actuator state that ψ_t encodes forward through the executed actions.
+    #[serde(default)]
+    pub residual_reads_context_age: bool,
 }
 
 impl EgoDynConfig {
@@ -143,6 +153,8 @@ impl EgoDynConfig {
             seed: 0,
             action_history: 0,
             residual_velocities_only: false,
+            iz_from_dynamic_index: false,
+            residual_reads_context_age: false,
         }
     }
 
@@ -205,14 +217,6 @@ pub struct Normaliser {
 }
 
 impl Normaliser {
-    /// The parameter head's range, θ_nom · exp(∓b): (lowest, highest) per parameter.
-    pub fn theta_range(&self) -> ([f32; THETA_DIM], [f32; THETA_DIM]) {
-        let at = |sign: f32| {
-            std::array::from_fn(|k| self.theta_nom[k] * (sign * self.theta_bound[k]).exp())
-        };
-        (at(-1.0), at(1.0))
-    }
-
     /// θ_nom = geometric mean of the training fleet's base θ*; b = the largest |ln(θ*/θ_nom)|
     /// over the whole fleet (zero-shot pair included) plus the randomisation range ln 1.5 and a
     /// 0.2 margin, so that both zero-shot vehicles lie inside the head's range.
@@ -354,6 +358,14 @@ impl EgoDynamics {
         &self.device
     }
 
+    /// The parameter head's range θ_nom · exp(∓b): (lowest, highest) per parameter.
+    pub fn theta_range(&self) -> ([f32; THETA_DIM], [f32; THETA_DIM]) {
+        let bound = self.encoder.theta_log_bounds(&self.norm);
+        let at =
+            |sign: f32| std::array::from_fn(|k| self.norm.theta_nom[k] * (sign * bound[k]).exp());
+        (at(-1.0), at(1.0))
+    }
+
     /// Every trainable parameter by name.
     pub fn vars(&self) -> std::collections::BTreeMap<String, candle_core::Var> {
         self.params.vars()
@@ -416,23 +428,29 @@ impl EgoDynamics {
     /// window ends at x_t (it pairs x_t with a_{t−1}).
     pub fn recent_actions(&self, window_actions: &Tensor) -> Result<RecentActions> {
         let h = self.config.action_history;
-        if h == 0 {
-            return Ok(RecentActions(None));
-        }
         let k = window_actions.dim(1)?;
-        Ok(RecentActions(Some(window_actions.narrow(1, k - h, h)?)))
+        Ok(RecentActions {
+            actions: (h > 0)
+                .then(|| window_actions.narrow(1, k - h, h))
+                .transpose()?,
+            context_age: 0,
+        })
     }
 }
 
-/// The H executed actions before the current one, (batch, H, 2) oldest first; empty when the
-/// predictor reads none (`action_history` = 0).
+/// What happened since the window that gave ψ_t: the H executed actions before the current
+/// one, (batch, H, 2) oldest first (none when `action_history` = 0), and the number of steps
+/// taken since the window ended.
 #[derive(Clone, Debug)]
-pub struct RecentActions(pub Option<Tensor>);
+pub struct RecentActions {
+    pub actions: Option<Tensor>,
+    pub context_age: usize,
+}
 
 impl RecentActions {
     /// The recent actions one step later, once `action` (batch, 2) has been executed.
     pub fn after(&self, action: &Tensor) -> Result<Self> {
-        Ok(Self(match &self.0 {
+        let actions = match &self.actions {
             None => None,
             Some(recent) => {
                 let h = recent.dim(1)?;
@@ -441,6 +459,10 @@ impl RecentActions {
                     1,
                 )?)
             }
-        }))
+        };
+        Ok(Self {
+            actions,
+            context_age: self.context_age + 1,
+        })
     }
 }

@@ -39,7 +39,10 @@ impl Predictor {
         let residual = Mlp::new(
             &p.pp("residual"),
             &[
-                config.context + state_inputs + ACTION_DIM * (1 + config.action_history),
+                config.context
+                    + state_inputs
+                    + ACTION_DIM * (1 + config.action_history)
+                    + usize::from(config.residual_reads_context_age),
                 config.head_hidden,
                 config.head_hidden,
                 STATE_DIM,
@@ -98,8 +101,13 @@ impl Predictor {
             normed
         };
         let mut inputs = vec![psi.clone(), normed, action.clone()];
-        if let Some(recent) = &recent.0 {
-            inputs.push(recent.reshape((batch, ()))?);
+        if let Some(actions) = &recent.actions {
+            inputs.push(actions.reshape((batch, ()))?);
+        }
+        if config.residual_reads_context_age {
+            // In units of K_pred, so that the training rollout's ages span [0, 1).
+            let age = recent.context_age as f64 / config.k_pred.max(1) as f64;
+            inputs.push(Tensor::full(age as f32, (batch, 1), state.device())?);
         }
         let input = Tensor::cat(&inputs, D::Minus1)?;
         base + self.residual.forward(&input)?.broadcast_mul(&scale)?
