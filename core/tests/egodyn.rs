@@ -8,7 +8,7 @@ use dynadreamer_core::egodyn::data::{collect, Dataset, Exploration};
 use dynadreamer_core::egodyn::online::OnlineIdentifier;
 use dynadreamer_core::egodyn::train::Trainer;
 use dynadreamer_core::egodyn::{
-    theta_f32, EgoDynConfig, EgoDynamics, Normaliser, Variant, STATE_DIM, THETA_DIM,
+    theta_f32, EgoDynConfig, EgoDynamics, Normaliser, RolloutContext, Variant, STATE_DIM, THETA_DIM,
 };
 use dynadreamer_core::sim::chassis::{Action, Chassis};
 use dynadreamer_core::sim::env::VehicleChoice;
@@ -691,6 +691,61 @@ fn the_residual_reads_the_context_age_only_when_told_to_and_the_rollout_counts_i
         ..config
     });
     assert_eq!(aged(&ageless, 0), aged(&ageless, 3));
+}
+
+#[test]
+fn the_refreshed_rollout_shares_the_first_step_and_then_re_encodes_the_imagined_window() {
+    let data = small_data();
+    let config = EgoDynConfig {
+        action_history: 3,
+        ..EgoDynConfig::smoke()
+    };
+    let m = model_with_live_residual(config.clone());
+    let idx: Vec<usize> = data.origins().into_iter().step_by(5).take(4).collect();
+    let batch = data.batch(&idx, config.window, 3, m.device()).unwrap();
+    let encoded = m
+        .encode(&batch.window_states, &batch.window_actions)
+        .unwrap();
+    let fixed = m
+        .rollout_with(&encoded, &batch, 3, RolloutContext::Fixed)
+        .unwrap();
+    let refreshed = m
+        .rollout_with(&encoded, &batch, 3, RolloutContext::Refreshed)
+        .unwrap();
+    let step = |t: &Tensor, k| values(&t.narrow(1, k, 1).unwrap());
+    assert_eq!(step(&fixed, 0), step(&refreshed, 0));
+    assert_ne!(step(&fixed, 2), step(&refreshed, 2));
+    // Step 2 by hand: slide the window over x̂_{t+1} and a_t, re-encode with θ̂_t, predict.
+    let a0 = batch.actions.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
+    let a1 = batch.actions.narrow(1, 1, 1).unwrap().squeeze(1).unwrap();
+    let x1 = refreshed.narrow(1, 0, 1).unwrap();
+    let k = config.window;
+    let slide = |w: &Tensor, x: &Tensor| {
+        Tensor::cat(&[w.narrow(1, 1, k - 1).unwrap(), x.clone()], 1).unwrap()
+    };
+    let states = slide(&batch.window_states, &x1);
+    let actions = slide(&batch.window_actions, &a0.unsqueeze(1).unwrap());
+    let again = m
+        .encode_with(&states, &actions, &encoded.theta_hat)
+        .unwrap();
+    let x2 = m
+        .predict(
+            &again.psi,
+            &x1.squeeze(1).unwrap(),
+            &a1,
+            &m.recent_actions(&actions).unwrap(),
+            &again.theta_hat,
+        )
+        .unwrap();
+    let worst = step(&refreshed, 1)
+        .iter()
+        .zip(values(&x2))
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(
+        worst < 1e-5,
+        "step 2 differs from the hand-made step by {worst}"
+    );
 }
 
 #[test]

@@ -11,7 +11,7 @@ use dynadreamer_core::egodyn::data::{collect, Dataset, Exploration};
 use dynadreamer_core::egodyn::online::OnlineIdentifier;
 use dynadreamer_core::egodyn::train::Trainer;
 use dynadreamer_core::egodyn::{
-    EgoDynConfig, EgoDynamics, Normaliser, Variant, STATE_DIM, THETA_DIM,
+    EgoDynConfig, EgoDynamics, Normaliser, RolloutContext, Variant, STATE_DIM, THETA_DIM,
 };
 use dynadreamer_core::metrics;
 use dynadreamer_core::sim::env::VehicleChoice;
@@ -289,7 +289,10 @@ pub struct EvalReport {
     pub theta_source: String,
     pub in_dist: IdMetrics,
     pub zero_shot: IdMetrics,
+    /// Rollouts with ψ and θ̂ refreshed every step (the paper's protocol).
     pub mae: std::collections::BTreeMap<String, HorizonMae>,
+    /// The same rollouts with ψ and θ̂ held at the origin's (L_aux's rollout).
+    pub mae_fixed_context: std::collections::BTreeMap<String, HorizonMae>,
 }
 
 const STATE_NAMES: [&str; STATE_DIM] = ["vx", "vy", "ax", "ay", "yaw_rate", "yaw_accel"];
@@ -394,7 +397,13 @@ fn mean_std_by_name(
         .collect()
 }
 
-pub fn horizon_mae(model: &EgoDynamics, data: &Dataset) -> Result<HorizonMae> {
+/// Normalised and per-component MAE of open-loop rollouts from every origin of `data` with a
+/// full window and five valid next states.
+pub fn horizon_mae(
+    model: &EgoDynamics,
+    data: &Dataset,
+    context: RolloutContext,
+) -> Result<HorizonMae> {
     let k = model.config.window;
     let horizon = 5;
     let scale = model.norm.state_scale;
@@ -411,7 +420,7 @@ pub fn horizon_mae(model: &EgoDynamics, data: &Dataset) -> Result<HorizonMae> {
     for chunk in origins.chunks(CHUNK) {
         let batch = data.batch(chunk, k, horizon, model.device())?;
         let enc = model.encode(&batch.window_states, &batch.window_actions)?;
-        let pred = model.rollout(&enc, &batch, horizon)?;
+        let pred = model.rollout_with(&enc, &batch, horizon, context)?;
         let err = (pred - &batch.targets)?.abs()?.to_vec3::<f32>()?;
         for sample in err {
             for (h, row) in sample.iter().enumerate() {
@@ -453,9 +462,21 @@ pub fn eval_cmd(weights: &Path, data: Option<&Path>) -> Result<EvalReport> {
     let (eval_path, zero_path) = eval_paths(&train);
     let in_dist = load_data(&eval_path)?;
     let zero = load_data(&zero_path)?;
-    let mut mae = std::collections::BTreeMap::new();
-    mae.insert("in_dist".to_string(), horizon_mae(&model, &in_dist)?);
-    mae.insert("zero_shot".to_string(), horizon_mae(&model, &zero)?);
+    let mae_with = |context| -> Result<std::collections::BTreeMap<String, HorizonMae>> {
+        Ok([
+            (
+                "in_dist".to_string(),
+                horizon_mae(&model, &in_dist, context)?,
+            ),
+            (
+                "zero_shot".to_string(),
+                horizon_mae(&model, &zero, context)?,
+            ),
+        ]
+        .into())
+    };
+    let mae = mae_with(RolloutContext::Refreshed)?;
+    let mae_fixed_context = mae_with(RolloutContext::Fixed)?;
     Ok(EvalReport {
         variant: model.config.variant.name().into(),
         theta_source: if model.config.variant.physics() {
@@ -466,6 +487,7 @@ pub fn eval_cmd(weights: &Path, data: Option<&Path>) -> Result<EvalReport> {
         in_dist: id_metrics(&model, &in_dist)?,
         zero_shot: id_metrics(&model, &zero)?,
         mae,
+        mae_fixed_context,
     })
 }
 
@@ -528,7 +550,11 @@ pub fn format_eval(r: &EvalReport) -> String {
         }
         s.push('\n');
     }
-    for (name, m) in &r.mae {
+    let runs = [("refreshed ψ", &r.mae), ("fixed ψ", &r.mae_fixed_context)];
+    for (name, m) in runs
+        .iter()
+        .flat_map(|(c, m)| m.iter().map(move |(n, v)| (format!("{n}, {c}"), v)))
+    {
         s.push_str(&format!(
             "MAE {name} (normalised): H1 {:.4} H3 {:.4} H5 {:.4} (H5/H1 {:.2}) over {} origins\n",
             m.h1,

@@ -338,7 +338,11 @@ fn evaluate_condition(
         m.param_rel_err_per_param = id.rel_err_per_param;
         m.param_truth = id.truth;
         m.param_predicted = id.predicted;
-        let mae = crate::egodyn_cmd::horizon_mae(ego, &data)?;
+        let mae = crate::egodyn_cmd::horizon_mae(
+            ego,
+            &data,
+            dynadreamer_core::egodyn::RolloutContext::Refreshed,
+        )?;
         m.state_mae = StateMae {
             h1: mae.h1,
             h3: mae.h3,

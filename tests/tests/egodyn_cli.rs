@@ -67,9 +67,21 @@ fn collect_train_eval_writes_what_the_issue_names() {
         "/mae/in_dist/h5",
         "/mae/zero_shot/h1",
         "/mae/zero_shot/h5",
+        "/mae_fixed_context/in_dist/h5",
+        "/mae_fixed_context/zero_shot/h5",
     ] {
         let v = json.pointer(path).and_then(Value::as_f64);
         assert!(v.is_some_and(f64::is_finite), "{path}: {v:?}");
+    }
+    // Both protocols share the first step: ψ_t and θ̂_t of the real window.
+    for split in ["in_dist", "zero_shot"] {
+        let h1 = |key: &str| json[key][split]["h1"].as_f64().unwrap();
+        assert!(
+            (h1("mae") - h1("mae_fixed_context")).abs() <= 1e-6 * h1("mae"),
+            "{split}: H1 {} against {}",
+            h1("mae"),
+            h1("mae_fixed_context")
+        );
     }
     let csv = egodyn_cmd::trace_csv(&run, None, "Microlino").unwrap();
     let header = csv.lines().next().unwrap();

@@ -1,12 +1,12 @@
 //! The ego-dynamics losses (paper Eq. `eq:aux-loss`, Eq. `eq:param-loss`):
 //! L_aux = 1/K_pred Σ_k b_{t+k} ‖(x̂_{t+k} − x_{t+k}) / s‖₁, an open-loop rollout from the true
-//! x_t with ψ_t and θ̂_t fixed and the predicted state detached between steps, masked after a
-//! collision; L_param = ‖ln θ̂_t − ln θ*‖²₂ (= ‖ln(θ̂/θ_nom) − ln(θ*/θ_nom)‖²). Both are means
+//! x_t with ψ_t and θ̂_t fixed (the paper; or, as an option, refreshed every step as in
+//! imagination) and the predicted state detached between steps, masked after a collision; L_param = ‖ln θ̂_t − ln θ*‖²₂ (= ‖ln(θ̂/θ_nom) − ln(θ*/θ_nom)‖²). Both are means
 //! over the batch. The `no-ode` variant has no L_param.
 
 use candle_core::{Result, Tensor, D};
 
-use super::{EgoDynamics, Encoded};
+use super::{EgoDynamics, Encoded, RolloutContext};
 
 /// A training batch of rollout origins, all f32.
 pub struct Batch {
@@ -33,18 +33,51 @@ pub struct Losses {
 }
 
 impl EgoDynamics {
-    /// Open-loop predictions x̂_{t+1..t+H} (batch, H, 6) from the origins of `batch`, each
-    /// step fed the previous prediction detached from the graph and the executed actions.
+    /// The rollout of L_aux: open-loop predictions x̂_{t+1..t+H} (batch, H, 6) from the
+    /// origins of `batch`, each step fed the previous prediction detached from the graph and the
+    /// executed actions, with ψ and θ̂ as `config.aux_rollout_context` says.
     pub fn rollout(&self, encoded: &Encoded, batch: &Batch, horizon: usize) -> Result<Tensor> {
+        self.rollout_with(encoded, batch, horizon, self.config.aux_rollout_context)
+    }
+
+    /// [`EgoDynamics::rollout`] with ψ and θ̂ either held at the origin's or re-encoded every
+    /// step from the window slid over the (detached) predictions and the executed actions, as
+    /// imagination does (Eq. `eq:online-ctx`; both give the same first step). The re-encoded ψ
+    /// and θ̂ stay in the graph, so L_aux also trains the encoder on imagined windows.
+    pub fn rollout_with(
+        &self,
+        encoded: &Encoded,
+        batch: &Batch,
+        horizon: usize,
+        context: RolloutContext,
+    ) -> Result<Tensor> {
+        let k = batch.window_states.dim(1)?;
+        let slide = |w: &Tensor, x: &Tensor| -> Result<Tensor> {
+            Tensor::cat(&[w.narrow(1, 1, k - 1)?, x.unsqueeze(1)?], 1)
+        };
         let mut state = batch.origin.clone();
-        let mut recent = self.recent_actions(&batch.window_actions)?;
+        let (mut psi, mut theta_hat) = (encoded.psi.clone(), encoded.theta_hat.clone());
+        let (mut states, mut actions) = (batch.window_states.clone(), batch.window_actions.clone());
+        let mut recent = self.recent_actions(&actions)?;
         let mut out = Vec::with_capacity(horizon);
-        for k in 0..horizon {
-            let action = batch.actions.narrow(1, k, 1)?.squeeze(1)?;
-            let next = self.predict(&encoded.psi, &state, &action, &recent, &encoded.theta_hat)?;
-            recent = recent.after(&action)?;
+        for step in 0..horizon {
+            let action = batch.actions.narrow(1, step, 1)?.squeeze(1)?;
+            let next = self.predict(&psi, &state, &action, &recent, &theta_hat)?;
             state = next.detach();
             out.push(next);
+            if step + 1 == horizon {
+                break;
+            }
+            match context {
+                RolloutContext::Fixed => recent = recent.after(&action)?,
+                RolloutContext::Refreshed => {
+                    states = slide(&states, &state)?;
+                    actions = slide(&actions, &action)?;
+                    let encoded = self.encode_with(&states, &actions, &theta_hat)?;
+                    (psi, theta_hat) = (encoded.psi, encoded.theta_hat);
+                    recent = self.recent_actions(&actions)?;
+                }
+            }
         }
         Tensor::stack(&out, 1)
     }

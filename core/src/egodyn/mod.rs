@@ -128,6 +128,22 @@ pub struct EgoDynConfig {
     /// actuator state that ψ_t encodes forward through the executed actions.
     #[serde(default)]
     pub residual_reads_context_age: bool,
+    /// ψ and θ̂ along L_aux's rollout: held at the origin's (the paper) or refreshed every step
+    /// from the imagined window, as imagination refreshes them (Eq. `eq:online-ctx`).
+    #[serde(default)]
+    pub aux_rollout_context: RolloutContext,
+}
+
+/// How ψ and θ̂ evolve along an open-loop rollout.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RolloutContext {
+    /// Held at ψ_t, θ̂_t of the origin (L_aux in the paper).
+    #[default]
+    Fixed,
+    /// Re-encoded every step from the window slid over the imagined states and the executed
+    /// actions (Eq. `eq:online-ctx`): how imagination and the paper's H1/H3/H5 figures roll out.
+    Refreshed,
 }
 
 impl EgoDynConfig {
@@ -155,6 +171,7 @@ impl EgoDynConfig {
             residual_velocities_only: false,
             iz_from_dynamic_index: false,
             residual_reads_context_age: false,
+            aux_rollout_context: RolloutContext::Fixed,
         }
     }
 
