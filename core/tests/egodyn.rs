@@ -555,6 +555,25 @@ fn model_with_live_residual(config: EgoDynConfig) -> EgoDynamics {
     m
 }
 
+/// One Model3 sample's predictor inputs: θ, a random ψ, a_t, a random action window and x_t.
+struct OneSample {
+    theta: Tensor,
+    psi: Tensor,
+    action: Tensor,
+    window: Tensor,
+    state: Tensor,
+}
+
+fn one_sample(config: &EgoDynConfig) -> OneSample {
+    OneSample {
+        theta: row(&theta_of("Model3")),
+        psi: Tensor::randn(0f32, 1.0, (1, config.context), &Device::Cpu).unwrap(),
+        action: row(&[0.3, -0.2]),
+        window: Tensor::randn(0f32, 0.5, (1, config.window, 2), &Device::Cpu).unwrap(),
+        state: row(&[12.0, 0.1, 0.5, 1.0, 0.08, 0.2]),
+    }
+}
+
 #[test]
 fn the_residual_reads_the_recent_actions_and_with_velocities_only_not_the_accelerations() {
     let config = EgoDynConfig {
@@ -563,12 +582,14 @@ fn the_residual_reads_the_recent_actions_and_with_velocities_only_not_the_accele
         ..EgoDynConfig::smoke()
     };
     let m = model_with_live_residual(config.clone());
-    let theta = row(&theta_of("Model3"));
-    let psi = Tensor::randn(0f32, 1.0, (1, config.context), &Device::Cpu).unwrap();
-    let action = row(&[0.3, -0.2]);
-    let window = Tensor::randn(0f32, 0.5, (1, config.window, 2), &Device::Cpu).unwrap();
+    let OneSample {
+        theta,
+        psi,
+        action,
+        window,
+        state,
+    } = one_sample(&config);
     let recent = m.recent_actions(&window).unwrap();
-    let state = row(&[12.0, 0.1, 0.5, 1.0, 0.08, 0.2]);
     let predict =
         |state: &Tensor, recent| values(&m.predict(&psi, state, &action, recent, &theta).unwrap());
     let base = predict(&state, &recent);
@@ -609,8 +630,16 @@ fn the_residual_reads_the_recent_actions_and_with_velocities_only_not_the_accele
     assert_ne!(p(&state), p(&other_accelerations));
 }
 
-#[test]
-fn the_rollout_slides_the_executed_actions_into_the_recent_ones() {
+/// A live-residual smoke model with H = 3, a batch of four origins with `horizon` next steps
+/// from the small dataset, and their encoding.
+fn rollout_setup(
+    horizon: usize,
+) -> (
+    EgoDynConfig,
+    EgoDynamics,
+    dynadreamer_core::egodyn::loss::Batch,
+    dynadreamer_core::egodyn::Encoded,
+) {
     let data = small_data();
     let config = EgoDynConfig {
         action_history: 3,
@@ -618,10 +647,18 @@ fn the_rollout_slides_the_executed_actions_into_the_recent_ones() {
     };
     let m = model_with_live_residual(config.clone());
     let idx: Vec<usize> = data.origins().into_iter().step_by(5).take(4).collect();
-    let batch = data.batch(&idx, config.window, 2, m.device()).unwrap();
+    let batch = data
+        .batch(&idx, config.window, horizon, m.device())
+        .unwrap();
     let encoded = m
         .encode(&batch.window_states, &batch.window_actions)
         .unwrap();
+    (config, m, batch, encoded)
+}
+
+#[test]
+fn the_rollout_slides_the_executed_actions_into_the_recent_ones() {
+    let (config, m, batch, encoded) = rollout_setup(2);
     let rolled = m.rollout(&encoded, &batch, 2).unwrap();
     // Step by step: a_t joins the recent actions before a_{t+1} is applied.
     let a0 = batch.actions.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
@@ -661,11 +698,13 @@ fn the_residual_reads_the_context_age_only_when_told_to_and_the_rollout_counts_i
         ..EgoDynConfig::smoke()
     };
     let m = model_with_live_residual(config.clone());
-    let theta = row(&theta_of("Model3"));
-    let psi = Tensor::randn(0f32, 1.0, (1, config.context), &Device::Cpu).unwrap();
-    let action = row(&[0.3, -0.2]);
-    let state = row(&[12.0, 0.1, 0.5, 1.0, 0.08, 0.2]);
-    let window = Tensor::randn(0f32, 0.5, (1, config.window, 2), &Device::Cpu).unwrap();
+    let OneSample {
+        theta,
+        psi,
+        action,
+        window,
+        state,
+    } = one_sample(&config);
     let fresh = m.recent_actions(&window).unwrap();
     assert_eq!(fresh.context_age, 0);
     let later = fresh.after(&action).unwrap().after(&action).unwrap();
@@ -695,17 +734,7 @@ fn the_residual_reads_the_context_age_only_when_told_to_and_the_rollout_counts_i
 
 #[test]
 fn the_refreshed_rollout_shares_the_first_step_and_then_re_encodes_the_imagined_window() {
-    let data = small_data();
-    let config = EgoDynConfig {
-        action_history: 3,
-        ..EgoDynConfig::smoke()
-    };
-    let m = model_with_live_residual(config.clone());
-    let idx: Vec<usize> = data.origins().into_iter().step_by(5).take(4).collect();
-    let batch = data.batch(&idx, config.window, 3, m.device()).unwrap();
-    let encoded = m
-        .encode(&batch.window_states, &batch.window_actions)
-        .unwrap();
+    let (config, m, batch, encoded) = rollout_setup(3);
     let fixed = m
         .rollout_with(&encoded, &batch, 3, RolloutContext::Fixed)
         .unwrap();

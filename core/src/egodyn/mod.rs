@@ -176,12 +176,15 @@ impl EgoDynConfig {
     }
 
     /// The paper's sizes with an update budget that trains in under 30 minutes here, and the
-    /// predictor that measured better here (results/egodyn/README.md, session 9): the residual
-    /// reads the last 3 executed actions and only the velocities of x_t.
+    /// choices that measured better here (results/egodyn/README.md, sessions 9 and 10): the
+    /// residual reads the last 8 executed actions and only the velocities of x_t, L_aux rolls
+    /// out K_pred = 12 steps, and α_param = 0.3.
     pub fn cpu() -> Self {
         Self {
             updates: 4500,
-            action_history: 3,
+            k_pred: 12,
+            alpha_param: 0.3,
+            action_history: 8,
             residual_velocities_only: true,
             ..Self::paper()
         }
