@@ -658,7 +658,7 @@ fn rollout_setup(
 
 #[test]
 fn the_rollout_slides_the_executed_actions_into_the_recent_ones() {
-    let (config, m, batch, encoded) = rollout_setup(2);
+    let (_, m, batch, encoded) = rollout_setup(2);
     let rolled = m.rollout(&encoded, &batch, 2).unwrap();
     // Step by step: a_t joins the recent actions before a_{t+1} is applied.
     let a0 = batch.actions.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
