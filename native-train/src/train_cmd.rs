@@ -66,6 +66,11 @@ pub struct RunConfig {
     pub log_every: usize,
     /// Env steps between checkpoints (written at the next episode boundary).
     pub checkpoint_every: usize,
+    /// A folder written by `egodyn train`: the loop then uses that ego-dynamics module, frozen
+    /// (its own config and normalisation; the `egodyn` table is replaced by them), instead of
+    /// training one from scratch on the replay. Empty: from scratch.
+    #[serde(default)]
+    pub pretrained_egodyn: String,
 }
 
 impl TrainConfig {
@@ -101,6 +106,7 @@ impl TrainConfig {
                 imagination_repeats: 1,
                 log_every: 1,
                 checkpoint_every: 64,
+                pretrained_egodyn: String::new(),
             },
             _ => RunConfig {
                 scenario: "urban".into(),
@@ -114,6 +120,7 @@ impl TrainConfig {
                 imagination_repeats: 1,
                 log_every: 10,
                 checkpoint_every: 2_000,
+                pretrained_egodyn: String::new(),
             },
         };
         Ok(Self {
@@ -385,6 +392,17 @@ pub fn train(
     if rc.imagination_repeats == 0 {
         bail!("run.imagination_repeats must be at least 1");
     }
+    let pretrained = match rc.pretrained_egodyn.as_str() {
+        "" => None,
+        dir => Some(crate::egodyn_cmd::load_run(Path::new(dir))?.0),
+    };
+    let config = &match &pretrained {
+        Some(model) => TrainConfig {
+            egodyn: model.config.clone(),
+            ..config.clone()
+        },
+        None => config.clone(),
+    };
     std::fs::create_dir_all(out)?;
     std::fs::write(out.join("config.toml"), config.to_toml()?)?;
     let checkpoint = if resume {
@@ -411,6 +429,7 @@ pub fn train(
     )?;
     let mut replay = Dataset::with_frames(image);
     let mut ego: Option<Trainer> = None;
+    let mut pretrained = pretrained;
     let mut rng = ChaCha8Rng::seed_from_u64(rc.seed ^ 0x7a11);
     let mut wm_rng = ChaCha8Rng::seed_from_u64(rc.seed ^ 0x3a7);
     let mut actor_rng = ChaCha8Rng::seed_from_u64(rc.seed ^ 0xac70);
@@ -557,20 +576,23 @@ pub fn train(
         if ready && (step + 1).is_multiple_of(rc.train_every) {
             let t_wm = Instant::now();
             if ego.is_none() && uses_psi(config.wm.variant) {
-                let norm = Normaliser::from_fleet(replay.state_scale());
-                let egodyn_config = EgoDynConfig {
-                    updates: (rc.env_steps - step) / rc.train_every + 1,
-                    seed: rc.seed,
-                    ..config.egodyn.clone()
+                let model = match pretrained.take() {
+                    Some(model) => model,
+                    None => {
+                        let norm = Normaliser::from_fleet(replay.state_scale());
+                        let egodyn_config = EgoDynConfig {
+                            updates: (rc.env_steps - step) / rc.train_every + 1,
+                            seed: rc.seed,
+                            ..config.egodyn.clone()
+                        };
+                        EgoDynamics::new(egodyn_config, norm, &device)?
+                    }
                 };
-                ego = Some(Trainer::new(
-                    EgoDynamics::new(egodyn_config, norm, &device)?,
-                    &replay,
-                )?);
+                ego = Some(Trainer::new(model, &replay)?);
             }
             let ego_losses = match ego.as_mut() {
-                Some(trainer) => Some(trainer.update(&replay)?),
-                None => None,
+                Some(trainer) if rc.pretrained_egodyn.is_empty() => Some(trainer.update(&replay)?),
+                _ => None,
             };
             let model = ego.as_ref().map(|t| &t.model);
             let sampler = SequenceSampler::new(

@@ -296,3 +296,64 @@ fn killed_run_resumes_from_its_last_checkpoint() {
     assert!(err.contains("state.json"), "{err}");
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn a_pretrained_ego_dynamics_module_is_used_frozen() {
+    let dir = std::env::temp_dir().join(format!("dynadreamer-train-pre-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let data = dir.join("ego.safetensors");
+    dynadreamer_train::egodyn_cmd::collect_cmd(4, &data, 3, None).unwrap();
+    let ego_dir = dir.join("egodyn");
+    let info = dynadreamer_train::egodyn_cmd::train_cmd(
+        &data,
+        dynadreamer_core::egodyn::Variant::Full,
+        "smoke",
+        Some(5),
+        1,
+        &["action_history=2".into()],
+        &ego_dir,
+    )
+    .unwrap();
+    let mut config = TrainConfig::preset("smoke").unwrap();
+    config.run.pretrained_egodyn = ego_dir.display().to_string();
+    let run = dir.join("run");
+    let summary = train(&config, &run, false, |_, _| {}).unwrap();
+    assert!(summary.updates >= 1, "{summary:?}");
+    // The run records the module's own config, and never updates it.
+    let saved =
+        TrainConfig::from_toml(&std::fs::read_to_string(run.join("config.toml")).unwrap()).unwrap();
+    assert_eq!(saved.egodyn, info.config);
+    assert_eq!(saved.egodyn.action_history, 2);
+    let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let updates: Vec<serde_json::Value> = lines
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|l| l.get("updates").is_some())
+        .collect();
+    assert!(!updates.is_empty());
+    assert!(updates
+        .iter()
+        .all(|l| l["egodyn"].is_null() && !l["wm"].is_null()));
+    let load = |path: std::path::PathBuf| {
+        candle_core::safetensors::load(path, &candle_core::Device::Cpu).unwrap()
+    };
+    let before = load(ego_dir.join("weights.safetensors"));
+    let after = load(run.join("checkpoint").join("egodyn.safetensors"));
+    assert_eq!(
+        before.keys().collect::<std::collections::BTreeSet<_>>(),
+        after.keys().collect::<std::collections::BTreeSet<_>>()
+    );
+    for (name, t) in &before {
+        let values = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(values(t), values(&after[name]), "{name} moved");
+    }
+    // A folder without weights is an error naming it.
+    config.run.pretrained_egodyn = dir.join("nothing").display().to_string();
+    let err = format!(
+        "{:#}",
+        train(&config, &dir.join("run2"), false, |_, _| {}).unwrap_err()
+    );
+    assert!(err.contains("nothing"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
