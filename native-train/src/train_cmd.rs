@@ -392,7 +392,7 @@ pub fn train(
     if rc.imagination_repeats == 0 {
         bail!("run.imagination_repeats must be at least 1");
     }
-    let pretrained = match rc.pretrained_egodyn.as_str() {
+    let mut pretrained = match rc.pretrained_egodyn.as_str() {
         "" => None,
         dir => Some(crate::egodyn_cmd::load_run(Path::new(dir))?.0),
     };
@@ -429,7 +429,6 @@ pub fn train(
     )?;
     let mut replay = Dataset::with_frames(image);
     let mut ego: Option<Trainer> = None;
-    let mut pretrained = pretrained;
     let mut rng = ChaCha8Rng::seed_from_u64(rc.seed ^ 0x7a11);
     let mut wm_rng = ChaCha8Rng::seed_from_u64(rc.seed ^ 0x3a7);
     let mut actor_rng = ChaCha8Rng::seed_from_u64(rc.seed ^ 0xac70);

@@ -1,12 +1,13 @@
 //! The ego-dynamics losses (paper Eq. `eq:aux-loss`, Eq. `eq:param-loss`):
 //! L_aux = 1/K_pred Σ_k b_{t+k} ‖(x̂_{t+k} − x_{t+k}) / s‖₁, an open-loop rollout from the true
 //! x_t with ψ_t and θ̂_t fixed (the paper; or, as an option, refreshed every step as in
-//! imagination) and the predicted state detached between steps, masked after a collision; L_param = ‖ln θ̂_t − ln θ*‖²₂ (= ‖ln(θ̂/θ_nom) − ln(θ*/θ_nom)‖²). Both are means
-//! over the batch. The `no-ode` variant has no L_param.
+//! imagination) and the predicted state detached between steps, masked after a collision;
+//! L_param = ‖ln θ̂_t − ln θ*‖²₂ (= ‖ln(θ̂/θ_nom) − ln(θ*/θ_nom)‖²). Both are means over the
+//! batch. The `no-ode` variant has no L_param.
 
 use candle_core::{Result, Tensor, D};
 
-use super::{EgoDynamics, Encoded, RolloutContext};
+use super::{slide_window, EgoDynamics, Encoded, RolloutContext};
 
 /// A training batch of rollout origins, all f32.
 pub struct Batch {
@@ -51,10 +52,6 @@ impl EgoDynamics {
         horizon: usize,
         context: RolloutContext,
     ) -> Result<Tensor> {
-        let k = batch.window_states.dim(1)?;
-        let slide = |w: &Tensor, x: &Tensor| -> Result<Tensor> {
-            Tensor::cat(&[w.narrow(1, 1, k - 1)?, x.unsqueeze(1)?], 1)
-        };
         let mut state = batch.origin.clone();
         let (mut psi, mut theta_hat) = (encoded.psi.clone(), encoded.theta_hat.clone());
         let (mut states, mut actions) = (batch.window_states.clone(), batch.window_actions.clone());
@@ -71,8 +68,8 @@ impl EgoDynamics {
             match context {
                 RolloutContext::Fixed => recent = recent.after(&action)?,
                 RolloutContext::Refreshed => {
-                    states = slide(&states, &state)?;
-                    actions = slide(&actions, &action)?;
+                    states = slide_window(&states, &state)?;
+                    actions = slide_window(&actions, &action)?;
                     let encoded = self.encode_with(&states, &actions, &theta_hat)?;
                     (psi, theta_hat) = (encoded.psi, encoded.theta_hat);
                     recent = self.recent_actions(&actions)?;

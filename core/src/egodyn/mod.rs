@@ -458,6 +458,12 @@ impl EgoDynamics {
     }
 }
 
+/// A window (batch, K, d) slid one step: its oldest entry dropped, `x` (batch, d) appended.
+pub(crate) fn slide_window(window: &Tensor, x: &Tensor) -> Result<Tensor> {
+    let k = window.dim(1)?;
+    Tensor::cat(&[window.narrow(1, 1, k - 1)?, x.unsqueeze(1)?], 1)
+}
+
 /// What happened since the window that gave ψ_t: the H executed actions before the current
 /// one, (batch, H, 2) oldest first (none when `action_history` = 0), and the number of steps
 /// taken since the window ended.

@@ -13,7 +13,7 @@ use std::collections::VecDeque;
 
 use candle_core::{Result, Tensor};
 
-use super::{EgoDynamics, ACTION_DIM, STATE_DIM, THETA_DIM};
+use super::{slide_window, EgoDynamics, ACTION_DIM, STATE_DIM, THETA_DIM};
 
 /// What the identifier reports each step.
 #[derive(Clone, Debug, PartialEq)]
@@ -131,16 +131,13 @@ impl EgoDynamics {
         action: &Tensor,
         alive: Option<&Tensor>,
     ) -> Result<ImaginedContext> {
-        let (_batch, k, _s) = ctx.states.dims3()?;
+        let (_batch, _k, _s) = ctx.states.dims3()?;
         let recent = self.recent_actions(&ctx.actions)?;
         let next = self
             .predict(&ctx.psi, &ctx.state, action, &recent, &ctx.theta_hat)?
             .detach();
-        let slide = |w: &Tensor, x: &Tensor| -> Result<Tensor> {
-            Tensor::cat(&[w.narrow(1, 1, k - 1)?, x.unsqueeze(1)?], 1)
-        };
-        let states = slide(&ctx.states, &next)?;
-        let actions = slide(&ctx.actions, action)?;
+        let states = slide_window(&ctx.states, &next)?;
+        let actions = slide_window(&ctx.actions, action)?;
         let encoded = self.encode_with(&states, &actions, &ctx.theta_hat)?;
         let (mut psi, mut theta_hat) = (encoded.psi.detach(), encoded.theta_hat.detach());
         if let Some(alive) = alive {
