@@ -586,11 +586,12 @@ impl Gru {
     pub fn last_state(&self, x: &Tensor) -> Result<Tensor> {
         let (batch, steps, _inputs) = x.dims3()?;
         let hs = self.hidden;
-        // All input projections in one matmul.
-        let projected = self.w_in.forward(x)?;
         let mut h = Tensor::zeros((batch, hs), DType::F32, x.device())?;
         for t in 0..steps {
-            let xi = projected.narrow(1, t, 1)?.squeeze(1)?;
+            // Projected step by step: the gradient of a narrow is a zero tensor of its source's
+            // full shape, so slicing one (batch, steps, 3·hidden) projection per step would
+            // cost steps² · 3·hidden per sample in the backward pass; x has only `inputs`.
+            let xi = self.w_in.forward(&x.narrow(1, t, 1)?.squeeze(1)?)?;
             let hh = self.w_hidden.forward(&h)?;
             h = gru_cell(&xi, &hh, &h)?;
         }
