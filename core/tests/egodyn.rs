@@ -215,9 +215,19 @@ fn small_data() -> Dataset {
 #[test]
 fn every_parameter_receives_a_gradient_once_the_zero_layers_have_moved() {
     let data = small_data();
-    for variant in [Variant::Full, Variant::NoOde] {
+    let lagged = EgoDynConfig {
+        action_history: 4,
+        actuator_lags: true,
+        ..EgoDynConfig::smoke()
+    };
+    for config in [
+        EgoDynConfig::smoke(),
+        EgoDynConfig::smoke().with_variant(Variant::NoOde),
+        lagged,
+    ] {
+        let variant = config.variant;
         let m = EgoDynamics::new(
-            EgoDynConfig::smoke().with_variant(variant),
+            config,
             Normaliser::from_fleet(data.state_scale()),
             &Device::Cpu,
         )
@@ -237,6 +247,9 @@ fn every_parameter_receives_a_gradient_once_the_zero_layers_have_moved() {
             missing.is_empty(),
             "{variant:?}: no gradient for {missing:?}"
         );
+        if m.config.actuator_lags {
+            assert!(m.vars().contains_key("predictor.actuators.log_tau"));
+        }
     }
 }
 
@@ -797,17 +810,144 @@ fn collecting_on_two_threads_gives_the_same_dataset_as_on_one() {
 }
 
 #[test]
-fn an_action_history_longer_than_the_window_is_refused() {
+fn configs_the_model_cannot_build_are_refused_with_the_reason() {
+    let refusals = [
+        (
+            EgoDynConfig {
+                action_history: 9,
+                ..EgoDynConfig::smoke()
+            },
+            "action_history 9 exceeds the window 8",
+        ),
+        (
+            EgoDynConfig {
+                actuator_lags: true,
+                ..EgoDynConfig::smoke()
+            },
+            "actuator_lags needs action_history",
+        ),
+    ];
+    for (config, reason) in refusals {
+        let err = EgoDynamics::new(config, Normaliser::from_fleet(SCALE), &Device::Cpu)
+            .err()
+            .expect("refused");
+        assert!(err.to_string().contains(reason), "{err}");
+    }
+}
+
+fn lagged_model(history: usize) -> EgoDynamics {
     let config = EgoDynConfig {
-        action_history: 9,
+        action_history: history,
+        actuator_lags: true,
         ..EgoDynConfig::smoke()
     };
-    let err = EgoDynamics::new(config, Normaliser::from_fleet(SCALE), &Device::Cpu)
-        .err()
-        .expect("refused");
+    EgoDynamics::new(config, Normaliser::from_fleet(SCALE), &Device::Cpu).unwrap()
+}
+
+#[test]
+fn held_actions_pass_the_lags_unchanged_so_the_ode_is_the_papers() {
+    let m = lagged_model(4);
+    let theta = row(&theta_of("Model3"));
+    let state = row(&[12.0, 0.1, 0.5, 1.0, 0.08, 0.2]);
+    for action in [[0.3f32, -0.2], [-0.6, 0.5]] {
+        let a = row(&action);
+        let held = Tensor::from_slice(&action.repeat(4), (1, 4, 2), &Device::Cpu).unwrap();
+        let lagged = values(
+            &m.predictor
+                .physics_after(&state, &a, Some(&held), &theta, &m.config)
+                .unwrap(),
+        );
+        let instant = values(&m.predictor.physics(&state, &a, &theta, &m.config).unwrap());
+        for k in 0..STATE_DIM {
+            assert!(
+                (lagged[k] - instant[k]).abs() <= 1e-5 * instant[k].abs().max(1.0),
+                "{action:?} component {k}: {} vs {}",
+                lagged[k],
+                instant[k]
+            );
+        }
+    }
+}
+
+#[test]
+fn the_closed_form_actuator_state_equals_stepping_the_lag_through_the_history() {
+    let history = 5;
+    let m = lagged_model(history);
+    let lags = m.predictor.actuators.as_ref().unwrap();
+    let tau = lags.time_constants().unwrap();
+    assert_eq!(tau.len(), 3);
+    let recent: [[f32; 2]; 5] = [
+        [0.4, -0.3],
+        [-0.5, 0.1],
+        [0.9, 0.6],
+        [0.0, -0.8],
+        [-0.2, 0.2],
+    ];
+    let action = [0.7f32, -0.4];
+    let flat: Vec<f32> = recent.iter().flatten().copied().collect();
+    let recent_t = Tensor::from_vec(flat, (1, history, 2), &Device::Cpu).unwrap();
+    let substeps = m.config.substeps;
+    let got = lags
+        .substep_actions(&recent_t, &row(&action), substeps)
+        .unwrap();
+    assert_eq!(got.len(), substeps);
+    // Reference: start at rest on the oldest command, then step u += (c − u)(1 − e^{−dt/τ})
+    // through the history and the substeps of a_t, in f64.
+    let commands = |a: [f32; 2]| [a[0].max(0.0) as f64, (-a[0]).max(0.0) as f64, a[1] as f64];
+    let mut u = commands(recent[0]);
+    let mut advance = |u: &mut [f64; 3], c: [f64; 3], dt: f64| {
+        for i in 0..3 {
+            u[i] = c[i] + (u[i] - c[i]) * (-dt / tau[i] as f64).exp();
+        }
+    };
+    for a in &recent[1..] {
+        advance(&mut u, commands(*a), 0.1);
+    }
+    for (k, effective) in got.iter().enumerate() {
+        advance(&mut u, commands(action), 0.1 / substeps as f64);
+        let e = values(effective);
+        let want = [u[0] - u[1], u[2]];
+        for i in 0..2 {
+            assert!(
+                (e[i] as f64 - want[i]).abs() < 1e-5,
+                "substep {k} component {i}: {} vs {}",
+                e[i],
+                want[i]
+            );
+        }
+    }
+    // A 0.1 s time constant leaves about e^{-1} of a step change still to come after one step.
+    let last = values(&got[substeps - 1]);
     assert!(
-        err.to_string()
-            .contains("action_history 9 exceeds the window 8"),
-        "{err}"
+        last[1] > action[1] + 0.1 && last[1] < recent[4][1],
+        "steer {}",
+        last[1]
+    );
+}
+
+#[test]
+fn a_steer_step_after_straight_driving_turns_less_through_the_lag() {
+    let m = lagged_model(4);
+    let theta = row(&theta_of("Model3"));
+    let state = row(&[12.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    let action = row(&[0.0, 0.3]);
+    let straight = Tensor::zeros((1, 4, 2), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let lagged = values(
+        &m.predictor
+            .physics_after(&state, &action, Some(&straight), &theta, &m.config)
+            .unwrap(),
+    );
+    let instant = values(
+        &m.predictor
+            .physics(&state, &action, &theta, &m.config)
+            .unwrap(),
+    );
+    // Yaw rate (component 4): positive for a left steer, and smaller behind the lag.
+    assert!(lagged[4] > 0.0, "{lagged:?}");
+    assert!(
+        lagged[4] < 0.8 * instant[4],
+        "{} vs {}",
+        lagged[4],
+        instant[4]
     );
 }

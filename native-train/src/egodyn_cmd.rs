@@ -159,6 +159,9 @@ pub struct RunInfo {
     pub seconds: f64,
     pub final_aux: f32,
     pub final_param: f32,
+    /// The learnt actuator time constants τ (s) by actuator, when the model has the lags.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actuator_time_constants: Option<std::collections::BTreeMap<String, f32>>,
 }
 
 /// `egodyn train`.
@@ -223,12 +226,23 @@ pub fn train_cmd(
         &out.join("weights.safetensors"),
         &trainer.model.to_safetensors()?,
     )?;
+    let actuator_time_constants = match &trainer.model.predictor.actuators {
+        Some(lags) => Some(
+            dynadreamer_core::egodyn::actuator::ACTUATORS
+                .iter()
+                .map(|name| name.to_string())
+                .zip(lags.time_constants()?)
+                .collect(),
+        ),
+        None => None,
+    };
     let info = RunInfo {
         config,
         data: data_path.display().to_string(),
         seconds: bar.elapsed(),
         final_aux: aux,
         final_param: param,
+        actuator_time_constants,
     };
     std::fs::write(out.join("run.json"), serde_json::to_string_pretty(&info)?)?;
     Ok(info)

@@ -17,6 +17,7 @@
 //! model's token at t can both use it, and the predictor then maps (ψ_t, x_t, a_t) to x_{t+1}.
 //! Windows shorter than K at an episode start repeat their first pair.
 
+pub mod actuator;
 pub mod data;
 pub mod encoder;
 pub mod loss;
@@ -132,6 +133,11 @@ pub struct EgoDynConfig {
     /// from the imagined window, as imagination refreshes them (Eq. `eq:online-ctx`).
     #[serde(default)]
     pub aux_rollout_context: RolloutContext,
+    /// The ODE reads the actions through first-order steering, drive and brake lags with learnt
+    /// time constants, their states rebuilt from the action history ([`actuator`]); the paper
+    /// applies a_t instantly. Needs `action_history` ≥ 1.
+    #[serde(default)]
+    pub actuator_lags: bool,
 }
 
 /// How ψ and θ̂ evolve along an open-loop rollout.
@@ -172,6 +178,7 @@ impl EgoDynConfig {
             iz_from_dynamic_index: false,
             residual_reads_context_age: false,
             aux_rollout_context: RolloutContext::Fixed,
+            actuator_lags: false,
         }
     }
 
@@ -361,6 +368,13 @@ impl EgoDynamics {
                 "ego-dynamics config: action_history {} exceeds the window {}",
                 config.action_history, config.window
             )));
+        }
+        if config.actuator_lags && config.action_history == 0 {
+            return Err(candle_core::Error::Msg(
+                "ego-dynamics config: actuator_lags needs action_history ≥ 1 (the lags' state \
+                 is rebuilt from the executed actions)"
+                    .into(),
+            ));
         }
         let encoder = encoder::Encoder::new(&params.pp("encoder"), &config)?;
         let predictor = predictor::Predictor::new(&params.pp("predictor"), &config, &norm)?;

@@ -62,16 +62,18 @@ impl OdeParams {
     }
 }
 
-/// One 0.1 s step from states (batch, 6) under actions (batch, 2); returns (batch, 6).
+/// One 0.1 s step from states (batch, 6), one Euler substep per entry of `substep_actions`,
+/// each (batch, 2): the action a_t itself in every substep (the paper), or what the actuators
+/// deliver in each ([`super::actuator`]). Returns (batch, 6).
 pub fn bicycle_step(
     state: &Tensor,
-    action: &Tensor,
+    substep_actions: &[Tensor],
     p: &OdeParams,
     tire: &NeuralTire,
-    substeps: usize,
     a_max: f64,
 ) -> Result<Tensor> {
     let (batch, _s) = state.dims2()?;
+    let substeps = substep_actions.len();
     if substeps == 0 {
         return Err(candle_core::Error::Msg(
             "ego-dynamics: substeps must be at least 1".into(),
@@ -81,12 +83,12 @@ pub fn bicycle_step(
     let mut vx = state.narrow(1, 0, 1)?;
     let mut vy = state.narrow(1, 1, 1)?;
     let mut w = state.narrow(1, 4, 1)?;
-    let acc = action.narrow(1, 0, 1)?;
-    let steer = action.narrow(1, 1, 1)?;
-    let fxr = acc.mul(&p.m)?.affine(a_max, 0.0)?;
     let stiffness = Tensor::cat(&[&p.cf, &p.cr], 0)?;
     let (mut ax_sum, mut ay_sum, mut wdot_sum) = (None::<Tensor>, None::<Tensor>, None::<Tensor>);
-    for _ in 0..substeps {
+    for action in substep_actions {
+        let acc = action.narrow(1, 0, 1)?;
+        let steer = action.narrow(1, 1, 1)?;
+        let fxr = acc.mul(&p.m)?.affine(a_max, 0.0)?;
         let delta = steer.mul(&steer_gain(&vx)?)?.mul(&p.delta_max)?;
         let vx_floor = vx.maximum(SLIP_SPEED_FLOOR)?;
         let alpha_f = (&delta - crate::nn::atan(&(&vy + w.mul(&p.lf)?)?.div(&vx_floor)?)?)?;

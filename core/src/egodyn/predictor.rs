@@ -6,6 +6,7 @@
 
 use candle_core::{Result, Tensor, D};
 
+use super::actuator::ActuatorLags;
 use super::ode::{bicycle_step, OdeParams};
 use super::tire::NeuralTire;
 use super::{EgoDynConfig, Normaliser, RecentActions, ACTION_DIM, STATE_DIM};
@@ -16,6 +17,8 @@ use crate::nn::{Activation, Mlp, Params};
 
 pub struct Predictor {
     pub tire: Option<NeuralTire>,
+    /// The actuator lags in front of the ODE, when `actuator_lags` is on.
+    pub actuators: Option<ActuatorLags>,
     residual: Mlp,
 }
 
@@ -28,6 +31,11 @@ impl Predictor {
                 config.tire_hidden,
                 stiffness_ref,
             )?)
+        } else {
+            None
+        };
+        let actuators = if config.variant.physics() && config.actuator_lags {
+            Some(ActuatorLags::new(&p.pp("actuators"))?)
         } else {
             None
         };
@@ -50,10 +58,15 @@ impl Predictor {
             Activation::Silu,
             true,
         )?;
-        Ok(Self { tire, residual })
+        Ok(Self {
+            tire,
+            actuators,
+            residual,
+        })
     }
 
-    /// The physics part alone: the ODE step with θ (batch, 7), or x_t for `no-ode`.
+    /// The physics part alone: the ODE step with θ (batch, 7) under a_t applied instantly, or
+    /// x_t for `no-ode`.
     pub fn physics(
         &self,
         state: &Tensor,
@@ -61,17 +74,33 @@ impl Predictor {
         theta: &Tensor,
         config: &EgoDynConfig,
     ) -> Result<Tensor> {
-        match &self.tire {
-            Some(tire) => bicycle_step(
-                state,
-                action,
-                &OdeParams::from_theta(theta)?,
-                tire,
-                config.substeps,
-                config.a_max,
-            ),
-            None => Ok(state.clone()),
-        }
+        self.physics_after(state, action, None, theta, config)
+    }
+
+    /// The physics part after the executed actions `recent` (batch, H, 2): through the actuator
+    /// lags when the model has them (and `recent` is given), else a_t applied instantly.
+    pub fn physics_after(
+        &self,
+        state: &Tensor,
+        action: &Tensor,
+        recent: Option<&Tensor>,
+        theta: &Tensor,
+        config: &EgoDynConfig,
+    ) -> Result<Tensor> {
+        let Some(tire) = &self.tire else {
+            return Ok(state.clone());
+        };
+        let substep_actions = match (&self.actuators, recent) {
+            (Some(lags), Some(recent)) => lags.substep_actions(recent, action, config.substeps)?,
+            _ => vec![action.clone(); config.substeps],
+        };
+        bicycle_step(
+            state,
+            &substep_actions,
+            &OdeParams::from_theta(theta)?,
+            tire,
+            config.a_max,
+        )
     }
 
     /// x̂_{t+1} for ψ (batch, |ψ|), x_t (batch, 6), a_t (batch, 2), the recent actions
@@ -89,7 +118,7 @@ impl Predictor {
     ) -> Result<Tensor> {
         let (batch, _s) = state.dims2()?;
         let scale = norm.state_scale_tensor(state.device())?;
-        let base = self.physics(state, action, theta, config)?;
+        let base = self.physics_after(state, action, recent.actions.as_ref(), theta, config)?;
         let normed = state.broadcast_div(&scale)?;
         let normed = if config.residual_velocities_only {
             let columns: Vec<Tensor> = VELOCITIES
