@@ -218,6 +218,7 @@ fn every_parameter_receives_a_gradient_once_the_zero_layers_have_moved() {
     let lagged = EgoDynConfig {
         action_history: 4,
         actuator_lags: true,
+        actuator_gains: true,
         ..EgoDynConfig::smoke()
     };
     for config in [
@@ -248,7 +249,11 @@ fn every_parameter_receives_a_gradient_once_the_zero_layers_have_moved() {
             "{variant:?}: no gradient for {missing:?}"
         );
         if m.config.actuator_lags {
-            assert!(m.vars().contains_key("predictor.actuators.log_tau"));
+            for name in ["log_tau", "log_gain"] {
+                assert!(m
+                    .vars()
+                    .contains_key(&format!("predictor.actuators.{name}")));
+            }
         }
     }
 }
@@ -826,6 +831,14 @@ fn configs_the_model_cannot_build_are_refused_with_the_reason() {
             },
             "actuator_lags needs action_history",
         ),
+        (
+            EgoDynConfig {
+                action_history: 4,
+                actuator_gains: true,
+                ..EgoDynConfig::smoke()
+            },
+            "actuator_gains needs actuator_lags",
+        ),
     ];
     for (config, reason) in refusals {
         let err = EgoDynamics::new(config, Normaliser::from_fleet(SCALE), &Device::Cpu)
@@ -895,7 +908,7 @@ fn the_closed_form_actuator_state_equals_stepping_the_lag_through_the_history() 
     // through the history and the substeps of a_t, in f64.
     let commands = |a: [f32; 2]| [a[0].max(0.0) as f64, (-a[0]).max(0.0) as f64, a[1] as f64];
     let mut u = commands(recent[0]);
-    let mut advance = |u: &mut [f64; 3], c: [f64; 3], dt: f64| {
+    let advance = |u: &mut [f64; 3], c: [f64; 3], dt: f64| {
         for i in 0..3 {
             u[i] = c[i] + (u[i] - c[i]) * (-dt / tau[i] as f64).exp();
         }

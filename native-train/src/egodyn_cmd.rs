@@ -159,9 +159,10 @@ pub struct RunInfo {
     pub seconds: f64,
     pub final_aux: f32,
     pub final_param: f32,
-    /// The learnt actuator time constants τ (s) by actuator, when the model has the lags.
+    /// The learnt actuator time constants `tau_*` (s) and the drive and brake gains on a_max
+    /// (1 unless learnt), when the model has the lags.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub actuator_time_constants: Option<std::collections::BTreeMap<String, f32>>,
+    pub actuators: Option<std::collections::BTreeMap<String, f32>>,
 }
 
 /// `egodyn train`.
@@ -226,14 +227,19 @@ pub fn train_cmd(
         &out.join("weights.safetensors"),
         &trainer.model.to_safetensors()?,
     )?;
-    let actuator_time_constants = match &trainer.model.predictor.actuators {
-        Some(lags) => Some(
-            dynadreamer_core::egodyn::actuator::ACTUATORS
-                .iter()
-                .map(|name| name.to_string())
-                .zip(lags.time_constants()?)
-                .collect(),
-        ),
+    let actuators = match &trainer.model.predictor.actuators {
+        Some(lags) => {
+            let gains = lags.gains()?;
+            let mut learnt: std::collections::BTreeMap<String, f32> =
+                dynadreamer_core::egodyn::actuator::ACTUATORS
+                    .iter()
+                    .map(|name| format!("tau_{name}"))
+                    .zip(lags.time_constants()?)
+                    .collect();
+            learnt.insert("gain_drive".into(), gains[0]);
+            learnt.insert("gain_brake".into(), gains[1]);
+            Some(learnt)
+        }
         None => None,
     };
     let info = RunInfo {
@@ -242,7 +248,7 @@ pub fn train_cmd(
         seconds: bar.elapsed(),
         final_aux: aux,
         final_param: param,
-        actuator_time_constants,
+        actuators,
     };
     std::fs::write(out.join("run.json"), serde_json::to_string_pretty(&info)?)?;
     Ok(info)

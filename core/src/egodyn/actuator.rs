@@ -1,5 +1,5 @@
 //! First-order actuator lags in front of the bicycle ODE (a deviation from Eq. `eq:bicycle-ode`,
-//! off in every preset; README, Design). The paper's ODE applies a_t instantly
+//! on in the `cpu` preset; README, Design). The paper's ODE applies a_t instantly
 //! (F_xr = a_acc·m·a_max, δ = a_steer·g(vx)·δmax), while a vehicle's steering, drivetrain and
 //! brakes respond with lags (the simulator's are 0.05-0.2 s, and its steering is also rate
 //! limited). Each actuator u here obeys u̇ = (c − u)/τ with its command c and one learnt time
@@ -11,6 +11,10 @@
 //!   u_t = ρ^{H−1} c_{t−H} + Σ_{j=1}^{H−1} (1 − ρ) ρ^{H−1−j} c_{t−H+j}, ρ = exp(−Δt/τ);
 //! - within step t it moves toward c_t: after the k-th of n substeps
 //!   u = c_t + (u_t − c_t)·exp(−k·Δt/(n·τ)).
+//!
+//! With `actuator_gains` the drive and the brake also get a learnt gain each, zero-initialised
+//! in log space: F_xr = m·a_max·(e^{g_d}·u_drive − e^{g_b}·u_brake). The paper's single
+//! a_max = 3 m/s² serves both, while the simulator's brakes decelerate at 6-8.5 m/s².
 //!
 //! The ODE then reads the effective action [u_drive − u_brake, u_steer] in each substep. No
 //! actuator state is carried: it is a function of the action history, which is exact in an
@@ -29,13 +33,29 @@ pub const ACTUATORS: [&str; 3] = ["drive", "brake", "steer"];
 pub struct ActuatorLags {
     /// ln τ (s), one per actuator in the order of [`ACTUATORS`], shape (1, 3).
     log_tau: Tensor,
+    /// ln of the drive and brake gains relative to a_max, shape (1, 2), when they are learnt.
+    log_gain: Option<Tensor>,
 }
 
 impl ActuatorLags {
-    pub fn new(p: &Params) -> Result<Self> {
+    pub fn new(p: &Params, gains: bool) -> Result<Self> {
         let init = vec![INITIAL_TAU.ln() as f32; ACTUATORS.len()];
         Ok(Self {
             log_tau: p.get(&[1, ACTUATORS.len()], "log_tau", Init::Values(init))?,
+            log_gain: gains
+                .then(|| p.get(&[1, 2], "log_gain", Init::Zeros))
+                .transpose()?,
+        })
+    }
+
+    /// The drive and brake gains relative to a_max (1 without `actuator_gains`).
+    pub fn gains(&self) -> Result<[f32; 2]> {
+        Ok(match &self.log_gain {
+            Some(g) => {
+                let g = g.exp()?.flatten_all()?.to_vec1::<f32>()?;
+                [g[0], g[1]]
+            }
+            None => [1.0, 1.0],
         })
     }
 
@@ -51,7 +71,8 @@ impl ActuatorLags {
         Tensor::cat(&[acc.relu()?, acc.neg()?.relu()?, steer], D::Minus1)
     }
 
-    /// The effective actions [u_drive − u_brake, u_steer], one (batch, 2) per substep of step t,
+    /// The effective actions [e^{g_d}·u_drive − e^{g_b}·u_brake, u_steer] (gains 1 without
+    /// `actuator_gains`), one (batch, 2) per substep of step t,
     /// for the command a_t (batch, 2) after the executed actions `recent` (batch, H, 2), H ≥ 1.
     pub fn substep_actions(
         &self,
@@ -76,6 +97,7 @@ impl ActuatorLags {
             .broadcast_mul(&weights.unsqueeze(0)?)?
             .sum(1)?; // (batch, 3)
         let command = Self::commands(action)?;
+        let gain = self.log_gain.as_ref().map(|g| g.exp()).transpose()?;
         let gap = (start - &command)?;
         (1..=substeps)
             .map(|k| {
@@ -83,7 +105,12 @@ impl ActuatorLags {
                     .affine(-STEP_DT * k as f64 / substeps as f64, 0.0)?
                     .exp()?;
                 let u = (&command + gap.broadcast_mul(&left)?)?;
-                let acc = (u.narrow(1, 0, 1)? - u.narrow(1, 1, 1)?)?;
+                let longitudinal = u.narrow(1, 0, 2)?;
+                let longitudinal = match &gain {
+                    Some(g) => longitudinal.broadcast_mul(g)?,
+                    None => longitudinal,
+                };
+                let acc = (longitudinal.narrow(1, 0, 1)? - longitudinal.narrow(1, 1, 1)?)?;
                 Tensor::cat(&[acc, u.narrow(1, 2, 1)?], 1)
             })
             .collect()

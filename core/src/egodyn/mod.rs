@@ -135,9 +135,13 @@ pub struct EgoDynConfig {
     pub aux_rollout_context: RolloutContext,
     /// The ODE reads the actions through first-order steering, drive and brake lags with learnt
     /// time constants, their states rebuilt from the action history ([`actuator`]); the paper
-    /// applies a_t instantly. Needs `action_history` ≥ 1.
+    /// (and the `paper` preset) applies a_t instantly. Needs `action_history` ≥ 1.
     #[serde(default)]
     pub actuator_lags: bool,
+    /// With `actuator_lags`, the drive and the brake also get a learnt gain each on a_max
+    /// ([`actuator`]); the paper's a_max serves both.
+    #[serde(default)]
+    pub actuator_gains: bool,
 }
 
 /// How ψ and θ̂ evolve along an open-loop rollout.
@@ -179,13 +183,15 @@ impl EgoDynConfig {
             residual_reads_context_age: false,
             aux_rollout_context: RolloutContext::Fixed,
             actuator_lags: false,
+            actuator_gains: false,
         }
     }
 
     /// The paper's sizes with an update budget that trains in under 30 minutes here, and the
-    /// choices that measured better here (results/egodyn/README.md, sessions 9 and 10): the
+    /// choices that measured better here (results/egodyn/README.md, sessions 9, 10 and 12): the
     /// residual reads the last 8 executed actions and only the velocities of x_t, L_aux rolls
-    /// out K_pred = 12 steps, and α_param = 0.3.
+    /// out K_pred = 12 steps, α_param = 0.3, and the ODE reads the actions through learnt
+    /// actuator lags and drive/brake gains.
     pub fn cpu() -> Self {
         Self {
             updates: 4500,
@@ -193,6 +199,8 @@ impl EgoDynConfig {
             alpha_param: 0.3,
             action_history: 8,
             residual_velocities_only: true,
+            actuator_lags: true,
+            actuator_gains: true,
             ..Self::paper()
         }
     }
@@ -374,6 +382,11 @@ impl EgoDynamics {
                 "ego-dynamics config: actuator_lags needs action_history ≥ 1 (the lags' state \
                  is rebuilt from the executed actions)"
                     .into(),
+            ));
+        }
+        if config.actuator_gains && !config.actuator_lags {
+            return Err(candle_core::Error::Msg(
+                "ego-dynamics config: actuator_gains needs actuator_lags".into(),
             ));
         }
         let encoder = encoder::Encoder::new(&params.pp("encoder"), &config)?;

@@ -35,7 +35,10 @@ impl Predictor {
             None
         };
         let actuators = if config.variant.physics() && config.actuator_lags {
-            Some(ActuatorLags::new(&p.pp("actuators"))?)
+            Some(ActuatorLags::new(
+                &p.pp("actuators"),
+                config.actuator_gains,
+            )?)
         } else {
             None
         };
