@@ -227,21 +227,13 @@ pub fn train_cmd(
         &out.join("weights.safetensors"),
         &trainer.model.to_safetensors()?,
     )?;
-    let actuators = match &trainer.model.predictor.actuators {
-        Some(lags) => {
-            let gains = lags.gains()?;
-            let mut learnt: std::collections::BTreeMap<String, f32> =
-                dynadreamer_core::egodyn::actuator::ACTUATORS
-                    .iter()
-                    .map(|name| format!("tau_{name}"))
-                    .zip(lags.time_constants()?)
-                    .collect();
-            learnt.insert("gain_drive".into(), gains[0]);
-            learnt.insert("gain_brake".into(), gains[1]);
-            Some(learnt)
-        }
-        None => None,
-    };
+    let actuators = trainer
+        .model
+        .predictor
+        .actuators
+        .as_ref()
+        .map(|lags| lags.learnt())
+        .transpose()?;
     let info = RunInfo {
         config,
         data: data_path.display().to_string(),

@@ -48,6 +48,20 @@ impl ActuatorLags {
         })
     }
 
+    /// What was learnt, by name: `tau_drive`, `tau_brake`, `tau_steer` (s) and `gain_drive`,
+    /// `gain_brake` (relative to a_max; 1 without `actuator_gains`).
+    pub fn learnt(&self) -> Result<std::collections::BTreeMap<String, f32>> {
+        let mut learnt: std::collections::BTreeMap<String, f32> = ACTUATORS
+            .iter()
+            .map(|name| format!("tau_{name}"))
+            .zip(self.time_constants()?)
+            .collect();
+        let [drive, brake] = self.gains()?;
+        learnt.insert("gain_drive".into(), drive);
+        learnt.insert("gain_brake".into(), brake);
+        Ok(learnt)
+    }
+
     /// The drive and brake gains relative to a_max (1 without `actuator_gains`).
     pub fn gains(&self) -> Result<[f32; 2]> {
         Ok(match &self.log_gain {
@@ -72,8 +86,8 @@ impl ActuatorLags {
     }
 
     /// The effective actions [e^{g_d}·u_drive − e^{g_b}·u_brake, u_steer] (gains 1 without
-    /// `actuator_gains`), one (batch, 2) per substep of step t,
-    /// for the command a_t (batch, 2) after the executed actions `recent` (batch, H, 2), H ≥ 1.
+    /// `actuator_gains`), one (batch, 2) per substep of step t, for the command a_t (batch, 2)
+    /// after the executed actions `recent` (batch, H, 2), H ≥ 1.
     pub fn substep_actions(
         &self,
         recent: &Tensor,
@@ -82,8 +96,9 @@ impl ActuatorLags {
     ) -> Result<Vec<Tensor>> {
         let (_batch, history, _a) = recent.dims3()?;
         let device = recent.device();
-        let rate = self.log_tau.neg()?.exp()?; // 1/τ, (1, 3)
-                                               // Weights over the history, oldest first: ρ^{H−1−j}(1 − ρ), the oldest ρ^{H−1}.
+        // 1/τ, (1, 3).
+        let rate = self.log_tau.neg()?.exp()?;
+        // Weights over the history, oldest first: ρ^{H−1−j}(1 − ρ), the oldest ρ^{H−1}.
         let ages: Vec<f32> = (0..history).rev().map(|j| j as f32).collect();
         let ages = Tensor::from_vec(ages, (history, 1), device)?;
         let decay = ages.broadcast_mul(&rate)?.affine(-STEP_DT, 0.0)?.exp()?; // ρ^{age}, (H, 3)
