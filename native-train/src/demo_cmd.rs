@@ -44,6 +44,10 @@ pub struct DemoBench {
     /// The same for the combinations the ODE identifies (`Theta::COMBINATION_NAMES`: Cf/m,
     /// Cr/m, lf·Cf/Iz, lr·Cr/Iz), which the motion pins where m, Iz, Cf and Cr alone are not.
     pub combination_rel_err_5s: [f64; 4],
+    /// The same errors at the episode's first tick (θ̂ from a window of one state, repeated),
+    /// over the same episodes: the starting point that θ̂ at 5 s converges from.
+    pub theta_rel_err_start: [f64; 7],
+    pub combination_rel_err_start: [f64; 4],
     pub episodes_at_5s: usize,
 }
 
@@ -93,6 +97,18 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
     let mut episodes = 0;
     let mut done = 0;
     let (mut err_5s, mut combination_err_5s, mut at_5s) = ([0.0f64; 7], [0.0f64; 4], 0usize);
+    let (mut err_start, mut combination_err_start) = ([0.0f64; 7], [0.0f64; 4]);
+    let errors = |hat: &[f32; 7], truth: &[f32; 7]| {
+        (
+            relative_errors(hat, truth),
+            relative_errors(&Theta::combinations(hat), &Theta::combinations(truth)),
+        )
+    };
+    let add = |sum: &mut [f64], errors: &[f64]| {
+        for (s, e) in sum.iter_mut().zip(errors) {
+            *s += e;
+        }
+    };
     let t0 = clock();
     while done < ticks {
         let mut session = Session::new(
@@ -106,24 +122,24 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
         session.set_driver(chosen)?;
         episodes += 1;
         let mut this_episode = 0;
+        let mut first = None;
         while done < ticks && episode_ticks.is_none_or(|cut| this_episode < cut) {
             let t = session.tick()?;
             done += 1;
             this_episode += 1;
             sum.accumulate(t.timing);
-            if let (50, Some(hat)) = (t.step, t.theta_hat) {
-                let theta_err = relative_errors(&hat, &t.theta_true);
-                let combination_err = relative_errors(
-                    &Theta::combinations(&hat),
-                    &Theta::combinations(&t.theta_true),
-                );
-                for (e, r) in err_5s.iter_mut().zip(theta_err) {
-                    *e += r;
+            if let Some(hat) = t.theta_hat {
+                if first.is_none() {
+                    first = Some(errors(&hat, &t.theta_true));
                 }
-                for (e, r) in combination_err_5s.iter_mut().zip(combination_err) {
-                    *e += r;
+                if let (50, Some((theta0, combination0))) = (t.step, &first) {
+                    let (theta_err, combination_err) = errors(&hat, &t.theta_true);
+                    add(&mut err_5s, &theta_err);
+                    add(&mut combination_err_5s, &combination_err);
+                    add(&mut err_start, theta0);
+                    add(&mut combination_err_start, combination0);
+                    at_5s += 1;
                 }
-                at_5s += 1;
             }
             if t.end.is_some() {
                 break;
@@ -142,6 +158,8 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
         episodes,
         theta_rel_err_5s: err_5s.map(|e| e / at_5s as f64),
         combination_rel_err_5s: combination_err_5s.map(|e| e / at_5s as f64),
+        theta_rel_err_start: err_start.map(|e| e / at_5s as f64),
+        combination_rel_err_start: combination_err_start.map(|e| e / at_5s as f64),
         episodes_at_5s: at_5s,
     })
 }

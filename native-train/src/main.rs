@@ -543,12 +543,17 @@ fn main() -> Result<()> {
                 };
                 use dynadreamer_core::sim::fleet::Theta;
                 println!(
-                    "  |θ̂ − θ*|/θ* at 5 s over {} episodes that lasted 5 s: {}",
-                    r.episodes_at_5s,
+                    "  |θ̂ − θ*|/θ* over {} episodes that lasted 5 s, first tick -> 5 s:",
+                    r.episodes_at_5s
+                );
+                println!(
+                    "    {}\n    -> {}",
+                    percentages(&Theta::NAMES, &r.theta_rel_err_start),
                     percentages(&Theta::NAMES, &r.theta_rel_err_5s)
                 );
                 println!(
-                    "  identifiable combinations at 5 s: {}",
+                    "  identifiable combinations:\n    {}\n    -> {}",
+                    percentages(&Theta::COMBINATION_NAMES, &r.combination_rel_err_start),
                     percentages(&Theta::COMBINATION_NAMES, &r.combination_rel_err_5s)
                 );
             }

@@ -118,6 +118,24 @@ fn bench_demo_cuts_episodes_and_names_its_driver() {
     // No episode reached 5 s (50 steps): no error is reported, not a made-up one.
     assert_eq!(r.episodes_at_5s, 0);
     assert!(r.theta_rel_err_5s.iter().all(|e| e.is_nan()));
+    assert!(r.theta_rel_err_start.iter().all(|e| e.is_nan()));
     let r = bench_demo(&weights, &run(None)).unwrap();
     assert_eq!(r.driver, DriverChoice::Agent, "the export has an actor");
+    // One expert episode past 5 s: the errors at its first tick and at 5 s are both read, and
+    // the identifiable combinations are closer to the truth at 5 s than at the start.
+    let long = DemoRun {
+        ticks: 51,
+        episode_ticks: None,
+        ..run(Some(DriverChoice::Expert))
+    };
+    let r = bench_demo(&weights, &long).unwrap();
+    assert_eq!((r.episodes, r.episodes_at_5s), (1, 1));
+    let mean = |e: &[f64]| e.iter().sum::<f64>() / e.len() as f64;
+    assert!(r.theta_rel_err_start.iter().all(|e| e.is_finite()));
+    assert!(
+        mean(&r.combination_rel_err_5s) < mean(&r.combination_rel_err_start),
+        "{:?} at 5 s against {:?} at the start",
+        r.combination_rel_err_5s,
+        r.combination_rel_err_start
+    );
 }
