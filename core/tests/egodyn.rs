@@ -212,6 +212,17 @@ fn small_data() -> Dataset {
     .unwrap()
 }
 
+/// A freshly initialised module for `config`, normalised on `data`, and its trainer.
+fn trainer_on(data: &Dataset, config: EgoDynConfig) -> Trainer {
+    let m = EgoDynamics::new(
+        config,
+        Normaliser::from_fleet(data.state_scale()),
+        &Device::Cpu,
+    )
+    .unwrap();
+    Trainer::new(m, data).unwrap()
+}
+
 #[test]
 fn every_parameter_receives_a_gradient_once_the_zero_layers_have_moved() {
     let data = small_data();
@@ -227,13 +238,7 @@ fn every_parameter_receives_a_gradient_once_the_zero_layers_have_moved() {
         lagged,
     ] {
         let variant = config.variant;
-        let m = EgoDynamics::new(
-            config,
-            Normaliser::from_fleet(data.state_scale()),
-            &Device::Cpu,
-        )
-        .unwrap();
-        let mut trainer = Trainer::new(m, &data).unwrap();
+        let mut trainer = trainer_on(&data, config);
         // Zero-initialised output layers block gradients to the layers below them until one
         // update has moved them.
         trainer.update(&data).unwrap();
@@ -454,13 +459,7 @@ fn losses_fall_on_a_small_fixed_dataset() {
         learning_rate: 3e-3,
         ..EgoDynConfig::smoke()
     };
-    let m = EgoDynamics::new(
-        config,
-        Normaliser::from_fleet(data.state_scale()),
-        &Device::Cpu,
-    )
-    .unwrap();
-    let mut trainer = Trainer::new(m, &data).unwrap();
+    let mut trainer = trainer_on(&data, config);
     let mut first = (0.0, 0.0);
     let mut last = (0.0, 0.0);
     for u in 0..300 {
@@ -963,4 +962,57 @@ fn a_steer_step_after_straight_driving_turns_less_through_the_lag() {
         lagged[4],
         instant[4]
     );
+}
+
+/// L_cons trains the encoder alone (the rollout's predictions enter Ŵ detached), needs at
+/// least one imagined step, and the total counts it with α_cons.
+#[test]
+fn the_consistency_loss_trains_only_the_encoder_and_counts_with_its_weight() {
+    let data = small_data();
+    let build = |alpha_consistency: f64| {
+        let config = EgoDynConfig {
+            alpha_consistency,
+            ..EgoDynConfig::smoke()
+        };
+        let mut trainer = trainer_on(&data, config);
+        // Moves the zero-initialised layers, which would otherwise block gradients.
+        trainer.update(&data).unwrap();
+        trainer.model
+    };
+    let m = build(1.0);
+    let c = &m.config;
+    let idx: Vec<usize> = data.origins().into_iter().step_by(7).take(32).collect();
+    let batch = data.batch(&idx, c.window, c.k_pred, m.device()).unwrap();
+    let encoded = m
+        .encode(&batch.window_states, &batch.window_actions)
+        .unwrap();
+    let predictions = m.rollout(&encoded, &batch, c.k_pred).unwrap();
+    let consistency = m
+        .consistency(&batch, &predictions, &encoded.theta_hat)
+        .unwrap();
+    assert!(consistency.to_scalar::<f32>().unwrap() > 0.0);
+    let grads = consistency.backward().unwrap();
+    let missing = dynadreamer_core::nn::missing_gradients(&m.vars(), &grads).unwrap();
+    for name in m.vars().keys() {
+        let reached = !missing.contains(name);
+        assert_eq!(
+            reached,
+            name.starts_with("encoder."),
+            "{name}: gradient from L_cons = {reached}"
+        );
+    }
+    let one_step = predictions.narrow(1, 0, 1).unwrap();
+    let zero = m
+        .consistency(&batch, &one_step, &encoded.theta_hat)
+        .unwrap();
+    assert_eq!(zero.to_scalar::<f32>().unwrap(), 0.0);
+    for alpha in [0.0, 1.0] {
+        let m = build(alpha);
+        let (l, _) = m.losses(&batch).unwrap();
+        let [total, aux, param, cons] = [&l.total, &l.aux, &l.param, &l.consistency]
+            .map(|t| t.to_scalar::<f32>().unwrap() as f64);
+        assert_eq!(cons > 0.0, alpha > 0.0, "L_cons = {cons} at α_cons = {alpha}");
+        let expected = c.alpha_aux * aux + c.alpha_param * param + alpha * cons;
+        assert!((total - expected).abs() < 1e-5, "{total} against {expected}");
+    }
 }

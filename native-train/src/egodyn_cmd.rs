@@ -211,7 +211,7 @@ pub fn train_cmd(
         if u % 10 == 0 || u + 1 == config.updates {
             let line = serde_json::json!({
                 "update": u, "total": l.total, "aux": l.aux, "param": l.param,
-                "grad_norm": l.grad_norm, "seconds": bar.elapsed(),
+                "consistency": l.consistency, "grad_norm": l.grad_norm, "seconds": bar.elapsed(),
             });
             writeln!(log, "{line}")?;
         }

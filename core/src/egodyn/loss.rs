@@ -4,6 +4,14 @@
 //! imagination) and the predicted state detached between steps, masked after a collision;
 //! L_param = ‖ln θ̂_t − ln θ*‖²₂ (= ‖ln(θ̂/θ_nom) − ln(θ*/θ_nom)‖²). Both are means over the
 //! batch. The `no-ode` variant has no L_param.
+//!
+//! Our addition (DESIGN.md §4), off in the `paper` preset: L_cons, which asks the encoder to read
+//! a window whose last j states are the rollout's predictions as it reads the real window at
+//! t + j, so that refreshing ψ and θ̂ in imagination (Eq. `eq:online-ctx`) tracks what the
+//! identifier would give on the real motion instead of re-identifying the model's own output:
+//! L_cons = mean over rows of b_{t+j} (‖ψ(Ŵ_{t+j}) − sg ψ(W_{t+j})‖² / |ψ|
+//! + ‖ln θ̂(Ŵ_{t+j}) − sg ln θ̂(W_{t+j})‖² / 7), j = 1 … J cycling over the batch's rows, with Ŵ
+//! encoded as imagination does (one stage from θ̂_t) and W as the identifier does (two stages).
 
 use candle_core::{Result, Tensor, D};
 
@@ -31,7 +39,12 @@ pub struct Losses {
     pub total: Tensor,
     pub aux: Tensor,
     pub param: Tensor,
+    /// L_cons (zero when α_cons = 0, and then not computed).
+    pub consistency: Tensor,
 }
+
+/// The most imagined steps J in L_cons's windows: the H5 rollout refreshes ψ four times.
+pub const CONSISTENCY_STEPS: usize = 4;
 
 impl EgoDynamics {
     /// The rollout of L_aux: open-loop predictions x̂_{t+1..t+H} (batch, H, 6) from the
@@ -85,7 +98,7 @@ impl EgoDynamics {
         let k_pred = batch.targets.dim(1)?;
         let predictions = self.rollout(&encoded, batch, k_pred)?;
         let scale = self.norm.state_scale_tensor(self.device())?.unsqueeze(0)?;
-        let error = (predictions - &batch.targets)?
+        let error = (&predictions - &batch.targets)?
             .broadcast_div(&scale)?
             .abs()?
             .sum(D::Minus1)?;
@@ -98,8 +111,74 @@ impl EgoDynamics {
         } else {
             Tensor::zeros((), candle_core::DType::F32, self.device())?
         };
+        let consistency = if self.config.alpha_consistency > 0.0 {
+            self.consistency(batch, &predictions, &encoded.theta_hat)?
+        } else {
+            Tensor::zeros((), candle_core::DType::F32, self.device())?
+        };
         let total = (aux.affine(self.config.alpha_aux, 0.0)?
-            + param.affine(self.config.alpha_param, 0.0)?)?;
-        Ok((Losses { total, aux, param }, encoded))
+            + param.affine(self.config.alpha_param, 0.0)?
+            + consistency.affine(self.config.alpha_consistency, 0.0)?)?;
+        Ok((
+            Losses {
+                total,
+                aux,
+                param,
+                consistency,
+            },
+            encoded,
+        ))
+    }
+
+    /// L_cons for the rollout `predictions` (batch, K_pred, 6) from `batch` with θ̂_t (batch, 7):
+    /// the rows are split into J equal groups, group j pairing Ŵ_{t+j} (the window slid over the
+    /// first j predictions) with W_{t+j} (slid over the first j targets); both take the executed
+    /// actions. Zero when the rollout or the window is too short for one imagined step.
+    pub fn consistency(
+        &self,
+        batch: &Batch,
+        predictions: &Tensor,
+        theta_hat: &Tensor,
+    ) -> Result<Tensor> {
+        let (rows, k, _s) = batch.window_states.dims3()?;
+        let (_rows, k_pred, _s) = predictions.dims3()?;
+        let steps = CONSISTENCY_STEPS.min(k_pred - 1).min(k - 1);
+        let group = rows / steps.max(1);
+        if steps == 0 || group == 0 {
+            return Tensor::zeros((), candle_core::DType::F32, self.device());
+        }
+        let slide = |window: &Tensor, new: &Tensor, r0: usize, j: usize| -> Result<Tensor> {
+            Tensor::cat(
+                &[
+                    window.narrow(0, r0, group)?.narrow(1, j, k - j)?,
+                    new.narrow(0, r0, group)?.narrow(1, 0, j)?,
+                ],
+                1,
+            )
+        };
+        let (mut imagined, mut real, mut actions, mut theta, mut mask) =
+            (vec![], vec![], vec![], vec![], vec![]);
+        for j in 1..=steps {
+            let r0 = (j - 1) * group;
+            imagined.push(slide(&batch.window_states, &predictions.detach(), r0, j)?);
+            real.push(slide(&batch.window_states, &batch.targets, r0, j)?);
+            actions.push(slide(&batch.window_actions, &batch.actions, r0, j)?);
+            theta.push(theta_hat.detach().narrow(0, r0, group)?);
+            mask.push(batch.mask.narrow(0, r0, group)?.narrow(1, j - 1, 1)?);
+        }
+        let actions = Tensor::cat(&actions, 0)?;
+        let read = self.encode_with(
+            &Tensor::cat(&imagined, 0)?,
+            &actions,
+            &Tensor::cat(&theta, 0)?,
+        )?;
+        let truth = self.encode(&Tensor::cat(&real, 0)?, &actions)?;
+        let mean_sq = |a: &Tensor, b: &Tensor| -> Result<Tensor> {
+            (a - b.detach())?.sqr()?.mean_keepdim(D::Minus1)
+        };
+        let per_row = (mean_sq(&read.psi, &truth.psi)?
+            + mean_sq(&read.theta_hat.log()?, &truth.theta_hat.log()?)?)?;
+        let mask = Tensor::cat(&mask, 0)?;
+        (per_row * &mask)?.mean_all()
     }
 }

@@ -142,6 +142,10 @@ pub struct EgoDynConfig {
     /// ([`actuator`]); the paper's a_max serves both.
     #[serde(default)]
     pub actuator_gains: bool,
+    /// α_cons, the weight of L_cons ([`loss`]): the encoder reads a window ending in predicted
+    /// states as it reads the real one; 0 (off) in the paper.
+    #[serde(default)]
+    pub alpha_consistency: f64,
 }
 
 /// How ψ and θ̂ evolve along an open-loop rollout.
@@ -184,6 +188,7 @@ impl EgoDynConfig {
             aux_rollout_context: RolloutContext::Fixed,
             actuator_lags: false,
             actuator_gains: false,
+            alpha_consistency: 0.0,
         }
     }
 

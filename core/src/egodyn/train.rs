@@ -15,6 +15,7 @@ pub struct UpdateLosses {
     pub total: f32,
     pub aux: f32,
     pub param: f32,
+    pub consistency: f32,
     pub grad_norm: f32,
 }
 
@@ -91,6 +92,7 @@ impl Trainer {
             total: losses.total.to_scalar()?,
             aux: losses.aux.to_scalar()?,
             param: losses.param.to_scalar()?,
+            consistency: losses.consistency.to_scalar()?,
             grad_norm: norm as f32,
         })
     }
