@@ -1011,8 +1011,15 @@ fn the_consistency_loss_trains_only_the_encoder_and_counts_with_its_weight() {
         let (l, _) = m.losses(&batch).unwrap();
         let [total, aux, param, cons] = [&l.total, &l.aux, &l.param, &l.consistency]
             .map(|t| t.to_scalar::<f32>().unwrap() as f64);
-        assert_eq!(cons > 0.0, alpha > 0.0, "L_cons = {cons} at α_cons = {alpha}");
+        assert_eq!(
+            cons > 0.0,
+            alpha > 0.0,
+            "L_cons = {cons} at α_cons = {alpha}"
+        );
         let expected = c.alpha_aux * aux + c.alpha_param * param + alpha * cons;
-        assert!((total - expected).abs() < 1e-5, "{total} against {expected}");
+        assert!(
+            (total - expected).abs() < 1e-5,
+            "{total} against {expected}"
+        );
     }
 }

@@ -9,9 +9,10 @@
 //! a window whose last j states are the rollout's predictions as it reads the real window at
 //! t + j, so that refreshing ψ and θ̂ in imagination (Eq. `eq:online-ctx`) tracks what the
 //! identifier would give on the real motion instead of re-identifying the model's own output:
-//! L_cons = mean over rows of b_{t+j} (‖ψ(Ŵ_{t+j}) − sg ψ(W_{t+j})‖² / |ψ|
-//! + ‖ln θ̂(Ŵ_{t+j}) − sg ln θ̂(W_{t+j})‖² / 7), j = 1 … J cycling over the batch's rows, with Ŵ
-//! encoded as imagination does (one stage from θ̂_t) and W as the identifier does (two stages).
+//! L_cons = mean over rows of b_{t+j} (‖ψ(Ŵ_{t+j}) − sg ψ(W_{t+j})‖² / |ψ| +
+//! ‖ln θ̂(Ŵ_{t+j}) − sg ln θ̂(W_{t+j})‖² / 7), j = 1 … J cycling over the batch's rows, with
+//! Ŵ encoded as imagination does (one stage from θ̂_t) and W as the identifier does (two
+//! stages).
 
 use candle_core::{Result, Tensor, D};
 
