@@ -51,6 +51,31 @@ pub struct DemoBench {
     pub episodes_at_5s: usize,
 }
 
+/// |θ̂ − θ*| / θ* per parameter and per identifiable combination (or sums of them).
+#[derive(Clone, Copy, Debug, Default)]
+struct ThetaErrors {
+    theta: [f64; 7],
+    combination: [f64; 4],
+}
+
+impl ThetaErrors {
+    fn of(hat: &[f32; 7], truth: &[f32; 7]) -> Self {
+        Self {
+            theta: relative_errors(hat, truth),
+            combination: relative_errors(&Theta::combinations(hat), &Theta::combinations(truth)),
+        }
+    }
+
+    fn add(&mut self, other: &Self) {
+        for (s, e) in self.theta.iter_mut().zip(other.theta) {
+            *s += e;
+        }
+        for (s, e) in self.combination.iter_mut().zip(other.combination) {
+            *s += e;
+        }
+    }
+}
+
 /// What `bench demo` runs.
 #[derive(clap::Args, Clone, Debug)]
 pub struct DemoRun {
@@ -96,19 +121,9 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
     let mut sum = TickTiming::default();
     let mut episodes = 0;
     let mut done = 0;
-    let (mut err_5s, mut combination_err_5s, mut at_5s) = ([0.0f64; 7], [0.0f64; 4], 0usize);
-    let (mut err_start, mut combination_err_start) = ([0.0f64; 7], [0.0f64; 4]);
-    let errors = |hat: &[f32; 7], truth: &[f32; 7]| {
-        (
-            relative_errors(hat, truth),
-            relative_errors(&Theta::combinations(hat), &Theta::combinations(truth)),
-        )
-    };
-    let add = |sum: &mut [f64], errors: &[f64]| {
-        for (s, e) in sum.iter_mut().zip(errors) {
-            *s += e;
-        }
-    };
+    // Summed over the episodes that reach 5 s: errors at 5 s and at their first tick.
+    let (mut at_5s_sum, mut start_sum, mut at_5s) =
+        (ThetaErrors::default(), ThetaErrors::default(), 0usize);
     let t0 = clock();
     while done < ticks {
         let mut session = Session::new(
@@ -129,15 +144,10 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
             this_episode += 1;
             sum.accumulate(t.timing);
             if let Some(hat) = t.theta_hat {
-                if first.is_none() {
-                    first = Some(errors(&hat, &t.theta_true));
-                }
-                if let (50, Some((theta0, combination0))) = (t.step, &first) {
-                    let (theta_err, combination_err) = errors(&hat, &t.theta_true);
-                    add(&mut err_5s, &theta_err);
-                    add(&mut combination_err_5s, &combination_err);
-                    add(&mut err_start, theta0);
-                    add(&mut combination_err_start, combination0);
+                let first = first.get_or_insert_with(|| ThetaErrors::of(&hat, &t.theta_true));
+                if t.step == 50 {
+                    at_5s_sum.add(&ThetaErrors::of(&hat, &t.theta_true));
+                    start_sum.add(first);
                     at_5s += 1;
                 }
             }
@@ -156,10 +166,10 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
         ticks_per_sec: n / seconds,
         mean: sum.scaled(1.0 / n),
         episodes,
-        theta_rel_err_5s: err_5s.map(|e| e / at_5s as f64),
-        combination_rel_err_5s: combination_err_5s.map(|e| e / at_5s as f64),
-        theta_rel_err_start: err_start.map(|e| e / at_5s as f64),
-        combination_rel_err_start: combination_err_start.map(|e| e / at_5s as f64),
+        theta_rel_err_5s: at_5s_sum.theta.map(|e| e / at_5s as f64),
+        combination_rel_err_5s: at_5s_sum.combination.map(|e| e / at_5s as f64),
+        theta_rel_err_start: start_sum.theta.map(|e| e / at_5s as f64),
+        combination_rel_err_start: start_sum.combination.map(|e| e / at_5s as f64),
         episodes_at_5s: at_5s,
     })
 }

@@ -143,7 +143,9 @@ impl EgoDynamics {
     ) -> Result<Tensor> {
         let (rows, k, _s) = batch.window_states.dims3()?;
         let (_rows, k_pred, _s) = predictions.dims3()?;
-        let steps = CONSISTENCY_STEPS.min(k_pred - 1).min(k - 1);
+        let steps = CONSISTENCY_STEPS
+            .min(k_pred.saturating_sub(1))
+            .min(k.saturating_sub(1));
         let group = rows / steps.max(1);
         if steps == 0 || group == 0 {
             return Tensor::zeros((), candle_core::DType::F32, self.device());
@@ -157,14 +159,15 @@ impl EgoDynamics {
                 1,
             )
         };
+        let (predictions, theta_hat) = (predictions.detach(), theta_hat.detach());
         let (mut imagined, mut real, mut actions, mut theta, mut mask) =
             (vec![], vec![], vec![], vec![], vec![]);
         for j in 1..=steps {
             let r0 = (j - 1) * group;
-            imagined.push(slide(&batch.window_states, &predictions.detach(), r0, j)?);
+            imagined.push(slide(&batch.window_states, &predictions, r0, j)?);
             real.push(slide(&batch.window_states, &batch.targets, r0, j)?);
             actions.push(slide(&batch.window_actions, &batch.actions, r0, j)?);
-            theta.push(theta_hat.detach().narrow(0, r0, group)?);
+            theta.push(theta_hat.narrow(0, r0, group)?);
             mask.push(batch.mask.narrow(0, r0, group)?.narrow(1, j - 1, 1)?);
         }
         let actions = Tensor::cat(&actions, 0)?;
