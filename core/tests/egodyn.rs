@@ -1023,3 +1023,133 @@ fn the_consistency_loss_trains_only_the_encoder_and_counts_with_its_weight() {
         );
     }
 }
+
+/// An imagination encoder: a module built with one draws the same identifier and predictor
+/// weights as without; added to a trained module it starts as a copy of the identifier (so it
+/// re-encodes exactly as the shared encoder did); only the refreshed L_aux and L_cons reach it;
+/// training it alone moves nothing else and lowers the refreshed rollout's error on a fixed
+/// batch; imagination then re-encodes with it; and it survives a save and load.
+#[test]
+fn an_imagination_encoder_starts_as_the_identifier_and_trains_alone() {
+    let data = small_data();
+    let norm = Normaliser::from_fleet(data.state_scale());
+    let with = EgoDynConfig {
+        imagination_updates: 40,
+        imagination_learning_rate: 1e-3,
+        alpha_consistency: 1.0,
+        ..EgoDynConfig::smoke()
+    };
+    let values = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let fresh = EgoDynamics::new(with.clone(), norm.clone(), &Device::Cpu).unwrap();
+    let plain = EgoDynamics::new(EgoDynConfig::smoke(), norm.clone(), &Device::Cpu).unwrap();
+    let plain_vars = plain.vars();
+    let mut separate = 0;
+    for (name, var) in fresh.vars() {
+        match plain_vars.get(&name) {
+            Some(other) => assert_eq!(
+                values(var.as_tensor()),
+                values(other.as_tensor()),
+                "{name} starts elsewhere with an imagination encoder"
+            ),
+            None => {
+                assert!(name.starts_with("imagination_encoder."), "{name}");
+                separate += 1;
+            }
+        }
+    }
+    let encoder_vars = plain_vars.keys().filter(|n| n.starts_with("encoder."));
+    assert_eq!(separate, encoder_vars.count());
+    let message = Trainer::imagination_only(plain, &data)
+        .err()
+        .expect("nothing to train")
+        .to_string();
+    assert!(message.contains("imagination encoder"), "{message}");
+
+    let mut trainer = trainer_on(&data, EgoDynConfig::smoke());
+    for _ in 0..20 {
+        trainer.update(&data).unwrap();
+    }
+    let shared = trainer.model;
+    let refused = shared.with_imagination_encoder(EgoDynConfig::smoke());
+    assert!(refused.is_err(), "no updates, no imagination encoder");
+    let m = shared.with_imagination_encoder(with.clone()).unwrap();
+    assert_eq!(m.config, with);
+    let c = &m.config;
+    let idx: Vec<usize> = data.origins().into_iter().step_by(5).take(64).collect();
+    let batch = data.batch(&idx, c.window, c.k_pred, m.device()).unwrap();
+    let (states, actions) = (&batch.window_states, &batch.window_actions);
+    let theta = m.encode(states, actions).unwrap().theta_hat;
+    let copy = m.reencode(states, actions, &theta).unwrap();
+    let original = shared.reencode(states, actions, &theta).unwrap();
+    assert_eq!(values(&copy.psi), values(&original.psi));
+    assert_eq!(values(&copy.theta_hat), values(&original.theta_hat));
+
+    let reaches = |loss: &Tensor| -> Vec<String> {
+        let grads = loss.backward().unwrap();
+        let missing = dynadreamer_core::nn::missing_gradients(&m.vars(), &grads).unwrap();
+        m.vars()
+            .into_keys()
+            .filter(|n| n.starts_with("imagination_encoder.") && !missing.contains(n))
+            .collect()
+    };
+    let (refreshed, _) = m.losses_with(&batch, RolloutContext::Refreshed).unwrap();
+    let (fixed, _) = m.losses_with(&batch, RolloutContext::Fixed).unwrap();
+    assert_eq!(
+        reaches(&refreshed.aux).len(),
+        separate,
+        "the refreshed L_aux"
+    );
+    assert_eq!(reaches(&refreshed.consistency).len(), separate, "L_cons");
+    assert!(reaches(&fixed.aux).is_empty(), "the fixed L_aux reaches it");
+    assert!(reaches(&refreshed.param).is_empty(), "L_param reaches it");
+    let grads = refreshed.consistency.backward().unwrap();
+    let missing = dynadreamer_core::nn::missing_gradients(&m.vars(), &grads).unwrap();
+    for name in m.vars().keys() {
+        let reached = !missing.contains(name);
+        assert_eq!(
+            reached,
+            name.starts_with("imagination_encoder."),
+            "{name}: L_cons"
+        );
+    }
+
+    let refreshed_aux = |m: &EgoDynamics| {
+        let (l, _) = m.losses_with(&batch, RolloutContext::Refreshed).unwrap();
+        l.aux.to_scalar::<f32>().unwrap()
+    };
+    let start = refreshed_aux(&m);
+    let mut trainer = Trainer::imagination_only(m, &data).unwrap();
+    assert_eq!(trainer.planned_updates(), 40);
+    for _ in 0..40 {
+        trainer.update(&data).unwrap();
+    }
+    let m = trainer.model;
+    let end = refreshed_aux(&m);
+    assert!(end < 0.97 * start, "refreshed L_aux {start} -> {end}");
+    let frozen = shared.vars();
+    for (name, var) in m.vars() {
+        match frozen.get(&name) {
+            Some(old) => assert_eq!(values(old.as_tensor()), values(var.as_tensor()), "{name}"),
+            None => assert!(name.starts_with("imagination_encoder."), "{name}"),
+        }
+    }
+
+    // Imagination re-encodes with the imagination encoder, not the identifier.
+    let ctx = m.imagination_start(states, actions).unwrap();
+    let action = batch.actions.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
+    let next = m.imagine_step(&ctx, &action, None).unwrap();
+    let imagined = m
+        .reencode(&next.states, &next.actions, &ctx.theta_hat)
+        .unwrap();
+    let identified = m
+        .encode_with(&next.states, &next.actions, &ctx.theta_hat)
+        .unwrap();
+    assert_eq!(values(&next.psi), values(&imagined.psi));
+    assert_ne!(values(&imagined.psi), values(&identified.psi));
+    let bytes = m.to_safetensors().unwrap();
+    let loaded = EgoDynamics::from_safetensors(m.config.clone(), &bytes, &Device::Cpu).unwrap();
+    let reloaded = loaded
+        .reencode(&next.states, &next.actions, &ctx.theta_hat)
+        .unwrap();
+    assert_eq!(values(&reloaded.psi), values(&imagined.psi));
+}

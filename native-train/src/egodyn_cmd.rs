@@ -90,42 +90,69 @@ const EVAL_SEED_OFFSET: u64 = 1_000_000;
 const ZERO_SHOT_SEED_OFFSET: u64 = 2_000_000;
 
 /// `egodyn collect`: `episodes` training episodes and a quarter as many of each evaluation set,
-/// with the BEV frames at `bev` pixels if given (the world model's offline data).
+/// with the BEV frames at `bev` pixels if given (the world model's offline data); driven by the
+/// expert with exploratory noise, or by the trained agent of the run folder `agent`.
 pub fn collect_cmd(
     episodes: usize,
     out: &Path,
     seed: u64,
     bev: Option<usize>,
+    agent: Option<&Path>,
 ) -> Result<CollectReport> {
     let start = Instant::now();
+    if agent.is_some() && bev.is_some() {
+        bail!("egodyn collect: --bev records the expert's driving; drop it with --agent");
+    }
     let (eval, zero) = eval_paths(out);
     let eval_episodes = (episodes / 4).max(1);
+    // The agent samples its actions for the training file, as it acts in training, and takes
+    // the actor's mean for the evaluation files, as `eval` and the demo drive.
     let jobs = [
-        (out.to_path_buf(), VehicleChoice::TrainPool, episodes, seed),
+        (
+            out.to_path_buf(),
+            VehicleChoice::TrainPool,
+            episodes,
+            seed,
+            true,
+        ),
         (
             eval,
             VehicleChoice::TrainPool,
             eval_episodes,
             seed + EVAL_SEED_OFFSET,
+            false,
         ),
         (
             zero,
             VehicleChoice::ZeroShot,
             eval_episodes,
             seed + ZERO_SHOT_SEED_OFFSET,
+            false,
         ),
     ];
     let mut files = Vec::new();
-    for (path, vehicle, n, s) in jobs {
+    for (path, vehicle, n, s, explore) in jobs {
         let bar = std::sync::Mutex::new(Progress::new(&format!("collect {}", path.display()), n));
         let finished = std::sync::atomic::AtomicUsize::new(0);
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let data = collect(&vehicle, n, s, Exploration::default(), bev, threads, |_| {
+        let on_episode = |_| {
             let done = finished.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             if let Ok(mut bar) = bar.lock() {
                 bar.tick(done, "");
             }
-        })?;
+        };
+        let data = match agent {
+            None => collect(
+                &vehicle,
+                n,
+                s,
+                Exploration::default(),
+                bev,
+                threads,
+                on_episode,
+            )?,
+            Some(run) => collect_with_agent(run, &vehicle, n, s, explore, threads, on_episode)?,
+        };
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir)?;
         }
@@ -138,12 +165,103 @@ pub fn collect_cmd(
     })
 }
 
+/// [`collect`]'s episodes (seeds `seed`, `seed + 1`, …; even ones urban, odd ones highway)
+/// driven by the trained agent of `run` through `Pilot::act`, its actions sampled from the actor
+/// if `explore`, else the actor's mean: the ego-dynamics module then also sees the agent's own
+/// driving, as the paper's joint training on the replay does. Each episode seeds its own
+/// generators, so the data does not depend on the number of threads.
+fn collect_with_agent(
+    run: &Path,
+    vehicle: &VehicleChoice,
+    episodes: usize,
+    seed: u64,
+    explore: bool,
+    threads: usize,
+    on_episode: impl Fn(usize) + Sync,
+) -> Result<Dataset> {
+    use dynadreamer_core::agent::pilot::{Driver, Pilot};
+    use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario};
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    let threads = threads.clamp(1, episodes.max(1));
+    let worker = |first: usize| -> Result<Vec<(usize, Dataset)>> {
+        let trained = crate::eval_cmd::load_run(run)?;
+        let pilot = Pilot {
+            wm: &trained.wm,
+            actor: Some(trained.agent.actor()),
+            ego: trained.ego.as_ref(),
+        };
+        let c = &trained.config.wm;
+        let mut envs = Vec::new();
+        for scenario in [Scenario::Urban, Scenario::Highway] {
+            envs.push(DrivingEnv::new(
+                EnvConfig::new(scenario).with_bev_size(c.tokenizer.image),
+            )?);
+        }
+        let options = ResetOptions {
+            vehicle: vehicle.clone(),
+            randomise: true,
+        };
+        let mut done = Vec::new();
+        for episode in (first..episodes).step_by(threads) {
+            let env = &mut envs[episode % 2];
+            let episode_seed = seed + episode as u64;
+            let mut wm_rng = ChaCha8Rng::seed_from_u64(episode_seed ^ 0x5eed_a6e7);
+            let mut actor_rng = ChaCha8Rng::seed_from_u64(episode_seed ^ 0xac70_c011);
+            let (mut obs, info) = env.reset(episode_seed, &options)?;
+            let mut driver = Driver::new(c.width, &Device::Cpu)?;
+            let mut state = info.ego.to_array().map(|x| x as f32);
+            let mut data = Dataset::with_frames(0);
+            loop {
+                let action = pilot.act(
+                    &mut driver,
+                    &obs.bev,
+                    state,
+                    explore,
+                    &mut wm_rng,
+                    &mut actor_rng,
+                )?;
+                let step = env.step([action[0] as f64, action[1] as f64])?;
+                data.record_step(state, action, step.reward as f32, &[]);
+                obs = step.obs;
+                state = step.info.ego.to_array().map(|x| x as f32);
+                if let Some(end) = step.info.end {
+                    let scenario = env.config.scenario.name();
+                    data.end_episode(state, &[], end, &info.theta, &info.vehicle, scenario);
+                    break;
+                }
+            }
+            on_episode(episode);
+            done.push((episode, data));
+        }
+        Ok(done)
+    };
+    dynadreamer_core::egodyn::data::in_episode_order(threads, 0, worker)
+}
+
 /// Writes through a temporary file and a rename, so a killed run leaves no half file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("partial");
     std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
     Ok(())
+}
+
+/// The episodes of every file in `paths`, in order, without their BEV frames: the module reads
+/// none, and files with and without them can then mix.
+pub fn load_files(paths: &[PathBuf]) -> Result<Dataset> {
+    let mut all: Option<Dataset> = None;
+    for path in paths {
+        let mut d = load_data(path)?;
+        d.frames = Vec::new();
+        d.frame_size = 0;
+        match &mut all {
+            None => all = Some(d),
+            Some(all) => all.append(d),
+        }
+    }
+    all.ok_or_else(|| anyhow::anyhow!("no data file given"))
 }
 
 pub fn load_data(path: &Path) -> Result<Dataset> {
@@ -156,6 +274,9 @@ pub fn load_data(path: &Path) -> Result<Dataset> {
 pub struct RunInfo {
     pub config: EgoDynConfig,
     pub data: String,
+    /// Further training files beside `data`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub more_data: Vec<String>,
     pub seconds: f64,
     pub final_aux: f32,
     pub final_param: f32,
@@ -165,9 +286,10 @@ pub struct RunInfo {
     pub actuators: Option<std::collections::BTreeMap<String, f32>>,
 }
 
-/// `egodyn train`.
+/// `egodyn train` on the episodes of every file in `data` (at least one; the first one's
+/// evaluation files are the run's default in `egodyn eval`).
 pub fn train_cmd(
-    data_path: &Path,
+    data: &[PathBuf],
     variant: Variant,
     preset: &str,
     updates: Option<usize>,
@@ -186,19 +308,73 @@ pub fn train_cmd(
     // Measured here: one thread runs an update of this small model in 320 ms, two in 430 ms
     // (the per-op overhead of rayon outweighs the split); a user's own setting wins.
     crate::pin_gemm_threads(1);
-    let data = load_data(data_path)?;
+    let Some((data_path, more_data)) = data.split_first() else {
+        bail!("egodyn train: no --data file");
+    };
+    let data = load_files(data)?;
     let device = Device::Cpu;
     let norm = Normaliser::from_fleet(data.state_scale());
-    let model = EgoDynamics::new(config.clone(), norm, &device)?;
+    // With an imagination encoder, the identifier and the predictor train first without it
+    // (L_cons, which only ever trains the reader of imagined windows, waits for it).
+    let identifier_config = EgoDynConfig {
+        imagination_updates: 0,
+        alpha_consistency: if config.imagination_updates > 0 {
+            0.0
+        } else {
+            config.alpha_consistency
+        },
+        ..config.clone()
+    };
+    let model = EgoDynamics::new(identifier_config, norm, &device)?;
     let mut trainer = Trainer::new(model, &data)?;
-    std::fs::create_dir_all(out)?;
-    let mut log = std::fs::File::create(out.join("metrics.jsonl"))?;
-    let mut bar = Progress::new(&format!("egodyn train {}", variant.name()), config.updates);
+    let mut log = std::fs::File::create({
+        std::fs::create_dir_all(out)?;
+        out.join("metrics.jsonl")
+    })?;
+    let (mut seconds, aux, param) =
+        run_updates(&mut trainer, &data, out, &mut log, variant.name())?;
+    if config.imagination_updates > 0 {
+        let model = trainer.model.with_imagination_encoder(config.clone())?;
+        trainer = Trainer::imagination_only(model, &data)?;
+        seconds += run_updates(&mut trainer, &data, out, &mut log, "imagination encoder")?.0;
+    }
+    let actuators = trainer
+        .model
+        .predictor
+        .actuators
+        .as_ref()
+        .map(|lags| lags.learnt())
+        .transpose()?;
+    let info = RunInfo {
+        config,
+        data: data_path.display().to_string(),
+        more_data: more_data.iter().map(|p| p.display().to_string()).collect(),
+        seconds,
+        final_aux: aux,
+        final_param: param,
+        actuators,
+    };
+    std::fs::write(out.join("run.json"), serde_json::to_string_pretty(&info)?)?;
+    Ok(info)
+}
+
+/// `trainer`'s planned updates with a progress bar, a `log` line (metrics.jsonl) every 10
+/// updates and the weights every 500 and at the end, into `out`; returns the seconds taken and
+/// L_aux, L_param averaged over the last 20 updates.
+fn run_updates(
+    trainer: &mut Trainer,
+    data: &Dataset,
+    out: &Path,
+    log: &mut std::fs::File,
+    label: &str,
+) -> Result<(f64, f32, f32)> {
+    let updates = trainer.planned_updates();
+    let mut bar = Progress::new(&format!("egodyn train {label}"), updates);
     let (mut aux, mut param) = (f32::NAN, f32::NAN);
     let window = 20;
     let mut recent: Vec<(f32, f32)> = Vec::new();
-    for u in 0..config.updates {
-        let l = trainer.update(&data)?;
+    for u in trainer.updates..updates {
+        let l = trainer.update(data)?;
         if !l.total.is_finite() {
             bail!("egodyn train: the loss became non-finite at update {u}: {l:?}");
         }
@@ -208,9 +384,9 @@ pub fn train_cmd(
         }
         aux = recent.iter().map(|r| r.0).sum::<f32>() / recent.len() as f32;
         param = recent.iter().map(|r| r.1).sum::<f32>() / recent.len() as f32;
-        if u % 10 == 0 || u + 1 == config.updates {
+        if u % 10 == 0 || u + 1 == updates {
             let line = serde_json::json!({
-                "update": u, "total": l.total, "aux": l.aux, "param": l.param,
+                "phase": label, "update": u, "total": l.total, "aux": l.aux, "param": l.param,
                 "consistency": l.consistency, "grad_norm": l.grad_norm, "seconds": bar.elapsed(),
             });
             writeln!(log, "{line}")?;
@@ -227,20 +403,69 @@ pub fn train_cmd(
         &out.join("weights.safetensors"),
         &trainer.model.to_safetensors()?,
     )?;
-    let actuators = trainer
-        .model
-        .predictor
-        .actuators
-        .as_ref()
-        .map(|lags| lags.learnt())
-        .transpose()?;
+    Ok((bar.elapsed(), aux, param))
+}
+
+/// What `egodyn distil --set` may change: nothing the trained networks' shapes or behaviour
+/// depend on.
+const DISTIL_SETTINGS: [&str; 6] = [
+    "imagination_learning_rate",
+    "alpha_aux",
+    "alpha_consistency",
+    "batch",
+    "grad_clip",
+    "k_pred",
+];
+
+/// `egodyn distil`: the trained module of `weights` with an imagination encoder that starts as a
+/// copy of its identifier and trains alone ([`Trainer::imagination_only`]) for `updates`
+/// updates, under its config and then `sets` (`--set`, e.g. imagination_learning_rate=1e-3),
+/// on the episodes of `data` (default: the files the module trained on); the identifier and the
+/// predictor are left as they are. A `--set` that changes the networks' shapes is refused.
+pub fn distil_cmd(
+    weights: &Path,
+    data: &[PathBuf],
+    updates: usize,
+    sets: &[String],
+    out: &Path,
+) -> Result<RunInfo> {
+    crate::pin_gemm_threads(1);
+    let (model, trained) = load_run(weights)?;
+    let files: Vec<PathBuf> = if data.is_empty() {
+        std::iter::once(&trained.data)
+            .chain(&trained.more_data)
+            .map(PathBuf::from)
+            .collect()
+    } else {
+        data.to_vec()
+    };
+    let all = load_files(&files)?;
+    for set in sets {
+        let key = set.split('=').next().unwrap_or_default().trim();
+        if !DISTIL_SETTINGS.contains(&key) {
+            bail!(
+                "egodyn distil: `--set {set}`: only the training settings {DISTIL_SETTINGS:?} \
+                 may change (the identifier and the predictor are trained)"
+            );
+        }
+    }
+    let mut config = model.config.clone();
+    config.imagination_updates = updates;
+    let config = crate::train_cmd::with_overrides(&config, sets)?;
+    let model = model.with_imagination_encoder(config.clone())?;
+    std::fs::create_dir_all(out)?;
+    let mut log = std::fs::File::create(out.join("metrics.jsonl"))?;
+    let mut trainer = Trainer::imagination_only(model, &all)?;
+    let (seconds, aux, param) =
+        run_updates(&mut trainer, &all, out, &mut log, "imagination encoder")?;
     let info = RunInfo {
         config,
-        data: data_path.display().to_string(),
-        seconds: bar.elapsed(),
+        data: files[0].display().to_string(),
+        more_data: files[1..].iter().map(|p| p.display().to_string()).collect(),
+        seconds,
         final_aux: aux,
         final_param: param,
-        actuators,
+        actuators: trained.actuators,
     };
     std::fs::write(out.join("run.json"), serde_json::to_string_pretty(&info)?)?;
     Ok(info)

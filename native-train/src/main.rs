@@ -164,11 +164,16 @@ enum EgodynCommand {
         /// Also record the BEV at this size (64 or 128), for the world model.
         #[arg(long)]
         bev: Option<usize>,
+        /// Drive with the trained agent of this run folder (`train --out`), its actions sampled
+        /// as in training, instead of the expert with exploratory noise.
+        #[arg(long)]
+        agent: Option<String>,
     },
     /// Train the module; writes weights.safetensors, metrics.jsonl and run.json into DIR.
     Train {
-        #[arg(long)]
-        data: String,
+        /// Logged driving (`egodyn collect`); repeat it to train on several files.
+        #[arg(long, required = true)]
+        data: Vec<String>,
         /// full | no-ode | single-step
         #[arg(long, default_value = "full")]
         variant: String,
@@ -181,6 +186,24 @@ enum EgodynCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Typed overrides of the preset, e.g. --set alpha_param=0.5 --set action_history=0.
+        #[arg(long = "set")]
+        sets: Vec<String>,
+        #[arg(long)]
+        out: String,
+    },
+    /// Give a trained module an imagination encoder: a copy of its identifier trained alone on
+    /// the refreshed rollout's L_aux and on L_cons, to read imagined windows (identifier and
+    /// predictor unchanged); writes weights.safetensors, metrics.jsonl and run.json into DIR.
+    Distil {
+        /// The trained module's folder (`egodyn train --out`).
+        #[arg(long)]
+        weights: String,
+        /// Logged driving; repeat for several files (default: the files the module trained on).
+        #[arg(long)]
+        data: Vec<String>,
+        #[arg(long, default_value_t = 1000)]
+        updates: usize,
+        /// Training settings only, e.g. --set imagination_learning_rate=1e-3 --set alpha_consistency=0.
         #[arg(long = "set")]
         sets: Vec<String>,
         #[arg(long)]
@@ -681,8 +704,15 @@ fn egodyn(what: EgodynCommand) -> Result<()> {
             out,
             seed,
             bev,
+            agent,
         } => {
-            let report = egodyn_cmd::collect_cmd(episodes, Path::new(&out), seed, bev)?;
+            let report = egodyn_cmd::collect_cmd(
+                episodes,
+                Path::new(&out),
+                seed,
+                bev,
+                agent.as_deref().map(Path::new),
+            )?;
             for (path, episodes, steps) in &report.files {
                 println!("{path}: {episodes} episodes, {steps} steps");
             }
@@ -698,8 +728,9 @@ fn egodyn(what: EgodynCommand) -> Result<()> {
             out,
         } => {
             let variant = Variant::parse(&variant).map_err(anyhow::Error::msg)?;
+            let data: Vec<std::path::PathBuf> = data.iter().map(Into::into).collect();
             let info = egodyn_cmd::train_cmd(
-                Path::new(&data),
+                &data,
                 variant,
                 &preset,
                 updates,
@@ -714,6 +745,26 @@ fn egodyn(what: EgodynCommand) -> Result<()> {
                 info.seconds,
                 info.final_aux,
                 info.final_param
+            );
+        }
+        EgodynCommand::Distil {
+            weights,
+            data,
+            updates,
+            sets,
+            out,
+        } => {
+            let data: Vec<std::path::PathBuf> = data.iter().map(Into::into).collect();
+            let info = egodyn_cmd::distil_cmd(
+                Path::new(&weights),
+                &data,
+                updates,
+                &sets,
+                Path::new(&out),
+            )?;
+            println!(
+                "distilled the imagination encoder for {} updates in {:.1} s; weights in {out}",
+                info.config.updates, info.seconds
             );
         }
         EgodynCommand::Eval {

@@ -579,9 +579,13 @@ pub fn train(
                     Some(model) => model,
                     None => {
                         let norm = Normaliser::from_fleet(replay.state_scale());
+                        // Trained online, the identifier never finishes, so there is no
+                        // imagination-encoder phase after it: one encoder reads both.
                         let egodyn_config = EgoDynConfig {
                             updates: (rc.env_steps - step) / rc.train_every + 1,
                             seed: rc.seed,
+                            imagination_updates: 0,
+                            alpha_consistency: 0.0,
                             ..config.egodyn.clone()
                         };
                         EgoDynamics::new(egodyn_config, norm, &device)?

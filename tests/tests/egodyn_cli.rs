@@ -19,7 +19,7 @@ fn scratch(name: &str) -> PathBuf {
 fn collect_train_eval_writes_what_the_issue_names() {
     let dir = scratch("e2e");
     let data = dir.join("d.safetensors");
-    let report = egodyn_cmd::collect_cmd(8, &data, 5, Some(64)).unwrap();
+    let report = egodyn_cmd::collect_cmd(8, &data, 5, Some(64), None).unwrap();
     assert_eq!(report.files.len(), 3);
     let (eval, zero) = egodyn_cmd::eval_paths(&data);
     assert!(data.exists() && eval.exists() && zero.exists());
@@ -41,8 +41,16 @@ fn collect_train_eval_writes_what_the_issue_names() {
         .all(|e| e.vehicle != "Fusorosa" && e.vehicle != "Microlino"));
 
     let run = dir.join("run");
-    let info =
-        egodyn_cmd::train_cmd(&data, Variant::Full, "smoke", Some(12), 1, &[], &run).unwrap();
+    let info = egodyn_cmd::train_cmd(
+        std::slice::from_ref(&data),
+        Variant::Full,
+        "smoke",
+        Some(12),
+        1,
+        &[],
+        &run,
+    )
+    .unwrap();
     assert_eq!(info.config.updates, 12);
     assert!(run.join("weights.safetensors").exists());
     let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
@@ -102,8 +110,16 @@ fn bad_inputs_are_clear_errors() {
     std::fs::write(&broken, b"not a safetensors file").unwrap();
     let err = egodyn_cmd::load_data(&broken).unwrap_err();
     assert!(format!("{err:#}").contains("ego-dynamics data"), "{err:#}");
-    let err = egodyn_cmd::train_cmd(&broken, Variant::Full, "huge", None, 0, &[], &dir.join("r"))
-        .unwrap_err();
+    let err = egodyn_cmd::train_cmd(
+        std::slice::from_ref(&broken),
+        Variant::Full,
+        "huge",
+        None,
+        0,
+        &[],
+        &dir.join("r"),
+    )
+    .unwrap_err();
     assert!(
         format!("{err:#}").contains("unknown preset `huge`"),
         "{err:#}"

@@ -303,10 +303,10 @@ fn a_pretrained_ego_dynamics_module_is_used_frozen() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let data = dir.join("ego.safetensors");
-    dynadreamer_train::egodyn_cmd::collect_cmd(4, &data, 3, None).unwrap();
+    dynadreamer_train::egodyn_cmd::collect_cmd(4, &data, 3, None, None).unwrap();
     let ego_dir = dir.join("egodyn");
     let info = dynadreamer_train::egodyn_cmd::train_cmd(
-        &data,
+        std::slice::from_ref(&data),
         dynadreamer_core::egodyn::Variant::Full,
         "smoke",
         Some(5),
@@ -348,6 +348,85 @@ fn a_pretrained_ego_dynamics_module_is_used_frozen() {
         let values = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert_eq!(values(t), values(&after[name]), "{name} moved");
     }
+    // The trained agent can drive the ego-dynamics collection, and a module trains on both
+    // files at once.
+    let agent_data = dir.join("agent.safetensors");
+    let report =
+        dynadreamer_train::egodyn_cmd::collect_cmd(3, &agent_data, 7, None, Some(&run)).unwrap();
+    let counts: Vec<usize> = report.files.iter().map(|f| f.1).collect();
+    assert_eq!(counts, [3, 1, 1], "{report:?}");
+    let read = |path: &std::path::Path| dynadreamer_train::egodyn_cmd::load_data(path).unwrap();
+    let driven = read(&agent_data);
+    assert!(
+        driven.episodes.iter().all(|e| e.len > 1),
+        "{:?}",
+        driven.episodes
+    );
+    let (_, zero_path) = dynadreamer_train::egodyn_cmd::eval_paths(&agent_data);
+    let zero = read(&zero_path);
+    assert!(["Fusorosa", "Microlino"].contains(&zero.episodes[0].vehicle.as_str()));
+    let again = dir.join("again.safetensors");
+    dynadreamer_train::egodyn_cmd::collect_cmd(3, &again, 7, None, Some(&run)).unwrap();
+    assert_eq!(
+        read(&again),
+        driven,
+        "the same seed drives the same episodes"
+    );
+    let err = dynadreamer_train::egodyn_cmd::collect_cmd(3, &again, 7, Some(64), Some(&run))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("--bev"), "{err}");
+    let both_dir = dir.join("egodyn-both");
+    let both = dynadreamer_train::egodyn_cmd::train_cmd(
+        &[data.clone(), agent_data.clone()],
+        dynadreamer_core::egodyn::Variant::Full,
+        "smoke",
+        Some(2),
+        1,
+        &["imagination_updates=3".into()],
+        &both_dir,
+    )
+    .unwrap();
+    assert_eq!(both.data, data.display().to_string());
+    assert_eq!(both.more_data, [agent_data.display().to_string()]);
+    // The imagination encoder's updates follow the identifier's, in the same log and weights.
+    let phases: Vec<String> = std::fs::read_to_string(both_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["phase"].to_string())
+        .collect();
+    assert_eq!(phases.first().map(String::as_str), Some("\"full\""));
+    assert_eq!(
+        phases.last().map(String::as_str),
+        Some("\"imagination encoder\"")
+    );
+    let (loaded, _) = dynadreamer_train::egodyn_cmd::load_run(&both_dir).unwrap();
+    assert!(loaded.imagination.is_some());
+    // `egodyn distil` adds one to a trained module, and refuses to change its networks.
+    let distilled = dir.join("egodyn-distilled");
+    let err = dynadreamer_train::egodyn_cmd::distil_cmd(
+        &ego_dir,
+        &[],
+        2,
+        &["window=4".into()],
+        &distilled,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("window=4"), "{err}");
+    let info = dynadreamer_train::egodyn_cmd::distil_cmd(
+        &ego_dir,
+        &[],
+        2,
+        &["imagination_learning_rate=1e-3".into()],
+        &distilled,
+    )
+    .unwrap();
+    assert_eq!(info.config.imagination_updates, 2);
+    assert_eq!(info.config.imagination_learning_rate, 1e-3);
+    let (loaded, _) = dynadreamer_train::egodyn_cmd::load_run(&distilled).unwrap();
+    assert!(loaded.imagination.is_some());
+
     // A folder without weights is an error naming it.
     config.run.pretrained_egodyn = dir.join("nothing").display().to_string();
     let err = format!(

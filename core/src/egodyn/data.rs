@@ -99,9 +99,21 @@ pub fn collect(
         }
         Ok(done)
     };
-    let mut parts = if threads == 1 {
+    in_episode_order(threads, bev.unwrap_or(0), worker)
+}
+
+/// Runs `worker(w)` for w = 0 … threads − 1 on as many threads (inline for one); each returns
+/// its episodes numbered, and the dataset holds them in episode order (`frame_size` as theirs),
+/// so it does not depend on the number of threads. The first error wins.
+pub fn in_episode_order<E: Send>(
+    threads: usize,
+    frame_size: usize,
+    worker: impl Fn(usize) -> std::result::Result<Vec<(usize, Dataset)>, E> + Sync,
+) -> std::result::Result<Dataset, E> {
+    let mut parts = if threads <= 1 {
         worker(0)?
     } else {
+        let worker = &worker;
         let results: Vec<_> = std::thread::scope(|scope| {
             let handles: Vec<_> = (0..threads)
                 .map(|w| scope.spawn(move || worker(w)))
@@ -118,7 +130,7 @@ pub fn collect(
         all
     };
     parts.sort_by_key(|(episode, _)| *episode);
-    let mut data = Dataset::with_frames(bev.unwrap_or(0));
+    let mut data = Dataset::with_frames(frame_size);
     for (_, part) in parts {
         data.append(part);
     }

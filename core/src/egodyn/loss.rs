@@ -11,8 +11,8 @@
 //! identifier would give on the real motion instead of re-identifying the model's own output:
 //! L_cons = mean over rows of b_{t+j} (‖ψ(Ŵ_{t+j}) − sg ψ(W_{t+j})‖² / |ψ| +
 //! ‖ln θ̂(Ŵ_{t+j}) − sg ln θ̂(W_{t+j})‖² / 7), j = 1 … J cycling over the batch's rows, with
-//! Ŵ encoded as imagination does (one stage from θ̂_t) and W as the identifier does (two
-//! stages).
+//! Ŵ encoded as imagination does (one stage from θ̂_t, by the imagination encoder where the
+//! config has one) and W as the identifier does (two stages).
 
 use candle_core::{Result, Tensor, D};
 
@@ -84,7 +84,7 @@ impl EgoDynamics {
                 RolloutContext::Refreshed => {
                     states = slide_window(&states, &state)?;
                     actions = slide_window(&actions, &action)?;
-                    let encoded = self.encode_with(&states, &actions, &theta_hat)?;
+                    let encoded = self.reencode(&states, &actions, &theta_hat)?;
                     (psi, theta_hat) = (encoded.psi, encoded.theta_hat);
                     recent = self.recent_actions(&actions)?;
                 }
@@ -95,9 +95,14 @@ impl EgoDynamics {
 
     /// Algorithm `alg:vd-encdec`: encode, roll out K_pred steps, and the two losses.
     pub fn losses(&self, batch: &Batch) -> Result<(Losses, Encoded)> {
+        self.losses_with(batch, self.config.aux_rollout_context)
+    }
+
+    /// [`EgoDynamics::losses`] with L_aux's rollout context given.
+    pub fn losses_with(&self, batch: &Batch, context: RolloutContext) -> Result<(Losses, Encoded)> {
         let encoded = self.encode(&batch.window_states, &batch.window_actions)?;
         let k_pred = batch.targets.dim(1)?;
-        let predictions = self.rollout(&encoded, batch, k_pred)?;
+        let predictions = self.rollout_with(&encoded, batch, k_pred, context)?;
         let scale = self.norm.state_scale_tensor(self.device())?.unsqueeze(0)?;
         let error = (&predictions - &batch.targets)?
             .broadcast_div(&scale)?
@@ -171,7 +176,7 @@ impl EgoDynamics {
             mask.push(batch.mask.narrow(0, r0, group)?.narrow(1, j - 1, 1)?);
         }
         let actions = Tensor::cat(&actions, 0)?;
-        let read = self.encode_with(
+        let read = self.reencode(
             &Tensor::cat(&imagined, 0)?,
             &actions,
             &Tensor::cat(&theta, 0)?,

@@ -146,6 +146,22 @@ pub struct EgoDynConfig {
     /// states as it reads the real one; 0 (off) in the paper.
     #[serde(default)]
     pub alpha_consistency: f64,
+    /// Updates of the imagination encoder (0: none, one encoder reads real and imagined windows
+    /// alike, as in the paper). With some, imagined windows (Eq. `eq:online-ctx`'s re-encoding,
+    /// the refreshed rollouts and L_cons's Ŵ) are read by a second encoder of the identifier's
+    /// shape: after the identifier's `updates`, it starts as a copy of the identifier and trains
+    /// alone for this many updates on α_aux·L_aux over the refreshed rollout (through itself)
+    /// plus α_cons·L_cons ([`train::Trainer::imagination_only`]). The identifier and the
+    /// predictor are left as they were, so H1 and identification do not change.
+    #[serde(default)]
+    pub imagination_updates: usize,
+    /// Peak learning rate of those updates (cosine decay to 10 %, as the identifier's).
+    #[serde(default = "default_imagination_learning_rate")]
+    pub imagination_learning_rate: f64,
+}
+
+fn default_imagination_learning_rate() -> f64 {
+    3e-4
 }
 
 /// How ψ and θ̂ evolve along an open-loop rollout.
@@ -189,17 +205,22 @@ impl EgoDynConfig {
             actuator_lags: false,
             actuator_gains: false,
             alpha_consistency: 0.0,
+            imagination_updates: 0,
+            imagination_learning_rate: default_imagination_learning_rate(),
         }
     }
 
     /// The paper's sizes with an update budget that trains in under 30 minutes here, and the
     /// choices that measured better here (results/egodyn/README.md, sessions 9, 10 and 12): the
     /// residual reads the last 8 executed actions and only the velocities of x_t, L_aux rolls
-    /// out K_pred = 12 steps, α_param = 0.3, and the ODE reads the actions through learnt
-    /// actuator lags and drive/brake gains.
+    /// out K_pred = 12 steps, α_param = 0.3, the ODE reads the actions through learnt
+    /// actuator lags and drive/brake gains, and an imagination encoder reads imagined windows
+    /// after 1000 updates of its own (session 14).
     pub fn cpu() -> Self {
         Self {
             updates: 4500,
+            imagination_updates: 1000,
+            alpha_consistency: 1.0,
             k_pred: 12,
             alpha_param: 0.3,
             action_history: 8,
@@ -340,6 +361,8 @@ pub struct EgoDynamics {
     pub norm: Normaliser,
     pub encoder: encoder::Encoder,
     pub predictor: predictor::Predictor,
+    /// The encoder of imagined windows, where `config.imagination_updates` > 0.
+    pub imagination: Option<encoder::Encoder>,
     params: Params,
     device: Device,
 }
@@ -396,11 +419,17 @@ impl EgoDynamics {
         }
         let encoder = encoder::Encoder::new(&params.pp("encoder"), &config)?;
         let predictor = predictor::Predictor::new(&params.pp("predictor"), &config, &norm)?;
+        // Built last, so the identifier and the predictor draw the same initial weights with
+        // and without it.
+        let imagination = (config.imagination_updates > 0)
+            .then(|| encoder::Encoder::new(&params.pp("imagination_encoder"), &config))
+            .transpose()?;
         Ok(Self {
             config,
             norm,
             encoder,
             predictor,
+            imagination,
             params,
             device: device.clone(),
         })
@@ -408,6 +437,34 @@ impl EgoDynamics {
 
     pub fn device(&self) -> &Device {
         &self.device
+    }
+
+    /// The same module, under `config` (whose `imagination_updates` > 0 and whose other fields
+    /// keep the networks' shapes), with an imagination encoder that starts as a copy of the
+    /// identifier, for [`train::Trainer::imagination_only`].
+    pub fn with_imagination_encoder(&self, config: EgoDynConfig) -> Result<Self> {
+        if config.imagination_updates == 0 {
+            return Err(candle_core::Error::Msg(
+                "ego-dynamics: an imagination encoder needs imagination_updates > 0".into(),
+            ));
+        }
+        let bytes = self.to_safetensors()?;
+        let mut tensors = candle_core::safetensors::load_buffer(&bytes, &self.device)?;
+        let copies: Vec<(String, Tensor)> = tensors
+            .iter()
+            .filter_map(|(name, t)| {
+                name.strip_prefix("encoder.")
+                    .map(|rest| (format!("imagination_encoder.{rest}"), t.clone()))
+            })
+            .collect();
+        tensors.extend(copies);
+        let norm = Normaliser::from_tensors(&tensors)?;
+        Self::build(
+            config,
+            norm,
+            Params::loaded(tensors, &self.device),
+            &self.device,
+        )
     }
 
     /// The parameter head's range θ_nom · exp(∓b): (lowest, highest) per parameter.
@@ -437,29 +494,51 @@ impl EgoDynamics {
             .norm
             .theta_nom_tensor(&self.device)?
             .repeat((batch, 1))?;
+        let first = self.stage(&self.encoder, states, actions, &nominal)?;
         if !self.config.variant.physics() {
-            let psi = self.encoder.context(states, actions, None, &self.norm)?;
-            return Ok(Encoded {
-                psi,
-                theta_hat: nominal,
-            });
+            return Ok(first);
         }
-        let first = self.encoder.encode(states, actions, &nominal, &self.norm)?;
-        self.encoder
-            .encode(states, actions, &first.theta_hat, &self.norm)
+        self.stage(&self.encoder, states, actions, &first.theta_hat)
     }
 
-    /// One encoding stage with given θ (Eq. `eq:online-ctx`, second line, uses θ̂_t).
+    /// One identifier stage with given θ on a real window (Algorithm `alg:dd-combined`'s
+    /// imagination start uses θ_nom).
     pub fn encode_with(
         &self,
         states: &Tensor,
         actions: &Tensor,
         theta: &Tensor,
     ) -> Result<Encoded> {
+        self.stage(&self.encoder, states, actions, theta)
+    }
+
+    /// One stage on an imagined window with θ̂_t (Eq. `eq:online-ctx`, second line): by the
+    /// imagination encoder where there is one, else by the identifier.
+    pub fn reencode(&self, states: &Tensor, actions: &Tensor, theta: &Tensor) -> Result<Encoded> {
+        let encoder = self.imagination.as_ref().unwrap_or(&self.encoder);
+        self.stage(encoder, states, actions, theta)
+    }
+
+    /// φ_phys from `theta`, then ψ and θ̂; the `no-ode` variant reads no φ_phys and keeps
+    /// θ̂ = θ_nom.
+    fn stage(
+        &self,
+        encoder: &encoder::Encoder,
+        states: &Tensor,
+        actions: &Tensor,
+        theta: &Tensor,
+    ) -> Result<Encoded> {
         if !self.config.variant.physics() {
-            return self.encode(states, actions);
+            let (batch, _k, _s) = states.dims3()?;
+            return Ok(Encoded {
+                psi: encoder.context(states, actions, None, &self.norm)?,
+                theta_hat: self
+                    .norm
+                    .theta_nom_tensor(&self.device)?
+                    .repeat((batch, 1))?,
+            });
         }
-        self.encoder.encode(states, actions, theta, &self.norm)
+        encoder.encode(states, actions, theta, &self.norm)
     }
 
     /// One predictor step x̂_{t+1} = f(ψ, x_t, a_t, a_{t−H..t−1}; θ̂) for (batch, 6) states,

@@ -138,7 +138,7 @@ impl EgoDynamics {
             .detach();
         let states = slide_window(&ctx.states, &next)?;
         let actions = slide_window(&ctx.actions, action)?;
-        let encoded = self.encode_with(&states, &actions, &ctx.theta_hat)?;
+        let encoded = self.reencode(&states, &actions, &ctx.theta_hat)?;
         let (mut psi, mut theta_hat) = (encoded.psi.detach(), encoded.theta_hat.detach());
         if let Some(alive) = alive {
             let dead = alive.affine(-1.0, 1.0)?;
