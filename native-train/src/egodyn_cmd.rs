@@ -526,6 +526,8 @@ pub struct EvalReport {
     pub theta_source: String,
     pub in_dist: IdMetrics,
     pub zero_shot: IdMetrics,
+    /// The zero-shot figures of each vehicle alone (Fusorosa, Microlino).
+    pub zero_shot_by_vehicle: std::collections::BTreeMap<String, IdMetrics>,
     /// Rollouts with ψ and θ̂ refreshed every step (the paper's protocol).
     pub mae: std::collections::BTreeMap<String, HorizonMae>,
     /// The same rollouts with ψ and θ̂ held at the origin's (L_aux's rollout).
@@ -561,7 +563,32 @@ fn identify(model: &EgoDynamics, data: &Dataset) -> Result<Vec<Vec<[f32; THETA_D
 }
 
 pub fn id_metrics(model: &EgoDynamics, data: &Dataset) -> Result<IdMetrics> {
-    let thetas = identify(model, data)?;
+    Ok(summarise(data, &identify(model, data)?, |_| true))
+}
+
+/// The identification metrics of each vehicle of `data` alone, by name, from θ̂ by step.
+fn by_vehicle(
+    data: &Dataset,
+    thetas: &[Vec<[f32; THETA_DIM]>],
+) -> std::collections::BTreeMap<String, IdMetrics> {
+    let names: std::collections::BTreeSet<&str> =
+        data.episodes.iter().map(|e| e.vehicle.as_str()).collect();
+    names
+        .into_iter()
+        .map(|name| {
+            let metrics = summarise(data, thetas, |e| e.vehicle == name);
+            (name.to_string(), metrics)
+        })
+        .collect()
+}
+
+/// The identification metrics of the episodes of `data` that `keep` accepts, from their θ̂ by
+/// step (`identify`).
+fn summarise(
+    data: &Dataset,
+    thetas: &[Vec<[f32; THETA_DIM]>],
+    keep: impl Fn(&dynadreamer_core::egodyn::data::EpisodeInfo) -> bool,
+) -> IdMetrics {
     let mut per_episode = Vec::new();
     let mut per_param = [0.0f64; THETA_DIM];
     let mut per_combination = [0.0f64; 4];
@@ -570,8 +597,8 @@ pub fn id_metrics(model: &EgoDynamics, data: &Dataset) -> Result<IdMetrics> {
     let mut counted = 0;
     let mut truths: [Vec<f64>; THETA_DIM] = Default::default();
     let mut predictions: [Vec<f64>; THETA_DIM] = Default::default();
-    for (ep, est) in data.episodes.iter().zip(&thetas) {
-        if est.is_empty() {
+    for (ep, est) in data.episodes.iter().zip(thetas) {
+        if est.is_empty() || !keep(ep) {
             continue;
         }
         counted += 1;
@@ -602,7 +629,7 @@ pub fn id_metrics(model: &EgoDynamics, data: &Dataset) -> Result<IdMetrics> {
     }
     let n = counted.max(1) as f64;
     let rel = metrics::mean(&per_episode);
-    Ok(IdMetrics {
+    IdMetrics {
         episodes: counted,
         windows,
         rel_err_mean: rel,
@@ -621,7 +648,7 @@ pub fn id_metrics(model: &EgoDynamics, data: &Dataset) -> Result<IdMetrics> {
         consistency: metrics::std_dev(&per_episode),
         truth: mean_std_by_name(&truths),
         predicted: mean_std_by_name(&predictions),
-    })
+    }
 }
 
 fn mean_std_by_name(
@@ -714,6 +741,7 @@ pub fn eval_cmd(weights: &Path, data: Option<&Path>) -> Result<EvalReport> {
     };
     let mae = mae_with(RolloutContext::Refreshed)?;
     let mae_fixed_context = mae_with(RolloutContext::Fixed)?;
+    let zero_thetas = identify(&model, &zero)?;
     Ok(EvalReport {
         variant: model.config.variant.name().into(),
         theta_source: if model.config.variant.physics() {
@@ -722,7 +750,8 @@ pub fn eval_cmd(weights: &Path, data: Option<&Path>) -> Result<EvalReport> {
             "nominal (no parameter head)".into()
         },
         in_dist: id_metrics(&model, &in_dist)?,
-        zero_shot: id_metrics(&model, &zero)?,
+        zero_shot: summarise(&zero, &zero_thetas, |_| true),
+        zero_shot_by_vehicle: by_vehicle(&zero, &zero_thetas),
         mae,
         mae_fixed_context,
     })
@@ -773,7 +802,15 @@ pub fn format_eval(r: &EvalReport) -> String {
         "ego-dynamics eval, variant {} (θ̂ from the {})\n",
         r.variant, r.theta_source
     );
-    for (name, m) in [("in-dist", &r.in_dist), ("zero-shot", &r.zero_shot)] {
+    let sets = [
+        ("in-dist".to_string(), &r.in_dist),
+        ("zero-shot".into(), &r.zero_shot),
+    ];
+    let vehicles = r
+        .zero_shot_by_vehicle
+        .iter()
+        .map(|(v, m)| (format!("zero-shot, {v} alone"), m));
+    for (name, m) in sets.into_iter().chain(vehicles) {
         s.push_str(&format!(
             "{name}: {} episodes, rel err {:.3}, log-MSE {:.3}, consistency {:.3}\n ",
             m.episodes, m.rel_err, m.log_mse, m.consistency

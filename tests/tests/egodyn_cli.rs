@@ -81,6 +81,24 @@ fn collect_train_eval_writes_what_the_issue_names() {
         let v = json.pointer(path).and_then(Value::as_f64);
         assert!(v.is_some_and(f64::is_finite), "{path}: {v:?}");
     }
+    // The vehicles alone add up to the pool: their episodes, and the per-episode mean error.
+    let by_vehicle = json["zero_shot_by_vehicle"].as_object().unwrap();
+    assert!(by_vehicle
+        .keys()
+        .all(|v| v == "Fusorosa" || v == "Microlino"));
+    let count = |m: &Value| m["episodes"].as_f64().unwrap();
+    let episodes: f64 = by_vehicle.values().map(count).sum();
+    assert_eq!(episodes, count(&json["zero_shot"]));
+    let weighted: f64 = by_vehicle
+        .values()
+        .map(|m| count(m) * m["rel_err"].as_f64().unwrap())
+        .sum::<f64>()
+        / episodes;
+    let pooled = json["zero_shot"]["rel_err"].as_f64().unwrap();
+    assert!(
+        (weighted - pooled).abs() < 1e-9,
+        "{weighted} against {pooled}"
+    );
     // Both protocols share the first step: ψ_t and θ̂_t of the real window.
     for split in ["in_dist", "zero_shot"] {
         let h1 = |key: &str| json[key][split]["h1"].as_f64().unwrap();
