@@ -170,7 +170,7 @@ pub fn collect_cmd(
 /// if `explore`, else the actor's mean: the ego-dynamics module then also sees the agent's own
 /// driving, as the paper's joint training on the replay does. Each episode seeds its own
 /// generators, so the data does not depend on the number of threads.
-fn collect_with_agent(
+pub fn collect_with_agent(
     run: &Path,
     vehicle: &VehicleChoice,
     episodes: usize,
@@ -336,7 +336,16 @@ pub fn train_cmd(
     if config.imagination_updates > 0 {
         let model = trainer.model.with_imagination_encoder(config.clone())?;
         trainer = Trainer::imagination_only(model, &data)?;
-        seconds += run_updates(&mut trainer, &data, out, &mut log, "imagination encoder")?.0;
+        // With K_pred = 1 (`single-step`) the rollout reaches no imagined window: the copy
+        // has nothing to learn and stays the identifier's.
+        if config.k_pred >= 2 {
+            seconds += run_updates(&mut trainer, &data, out, &mut log, "imagination encoder")?.0;
+        } else {
+            write_atomic(
+                &out.join("weights.safetensors"),
+                &trainer.model.to_safetensors()?,
+            )?;
+        }
     }
     let actuators = trainer
         .model
@@ -408,13 +417,12 @@ fn run_updates(
 
 /// What `egodyn distil --set` may change: nothing the trained networks' shapes or behaviour
 /// depend on.
-const DISTIL_SETTINGS: [&str; 6] = [
+const DISTIL_SETTINGS: [&str; 5] = [
     "imagination_learning_rate",
     "alpha_aux",
     "alpha_consistency",
     "batch",
     "grad_clip",
-    "k_pred",
 ];
 
 /// `egodyn distil`: the trained module of `weights` with an imagination encoder that starts as a
@@ -452,19 +460,26 @@ pub fn distil_cmd(
     let mut config = model.config.clone();
     config.imagination_updates = updates;
     let config = crate::train_cmd::with_overrides(&config, sets)?;
+    if config.k_pred < 2 {
+        bail!(
+            "egodyn distil: with k_pred {} the rollout reaches no imagined window, so there is \
+             nothing for an imagination encoder to learn",
+            config.k_pred
+        );
+    }
     let model = model.with_imagination_encoder(config.clone())?;
     std::fs::create_dir_all(out)?;
     let mut log = std::fs::File::create(out.join("metrics.jsonl"))?;
     let mut trainer = Trainer::imagination_only(model, &all)?;
-    let (seconds, aux, param) =
-        run_updates(&mut trainer, &all, out, &mut log, "imagination encoder")?;
+    let (seconds, _, _) = run_updates(&mut trainer, &all, out, &mut log, "imagination encoder")?;
+    // `final_aux` and `final_param` stay the identifier's, as `egodyn train` records them.
     let info = RunInfo {
         config,
         data: files[0].display().to_string(),
         more_data: files[1..].iter().map(|p| p.display().to_string()).collect(),
         seconds,
-        final_aux: aux,
-        final_param: param,
+        final_aux: trained.final_aux,
+        final_param: trained.final_param,
         actuators: trained.actuators,
     };
     std::fs::write(out.join("run.json"), serde_json::to_string_pretty(&info)?)?;

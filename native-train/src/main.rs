@@ -192,7 +192,8 @@ enum EgodynCommand {
         out: String,
     },
     /// Give a trained module an imagination encoder: a copy of its identifier trained alone on
-    /// the refreshed rollout's L_aux and on L_cons, to read imagined windows (identifier and
+    /// the refreshed rollout's L_aux, plus L_cons if the module's alpha_consistency (or
+    /// --set alpha_consistency=…) is above 0, to read imagined windows (identifier and
     /// predictor unchanged); writes weights.safetensors, metrics.jsonl and run.json into DIR.
     Distil {
         /// The trained module's folder (`egodyn train --out`).
@@ -764,7 +765,7 @@ fn egodyn(what: EgodynCommand) -> Result<()> {
             )?;
             println!(
                 "distilled the imagination encoder for {} updates in {:.1} s; weights in {out}",
-                info.config.updates, info.seconds
+                info.config.imagination_updates, info.seconds
             );
         }
         EgodynCommand::Eval {

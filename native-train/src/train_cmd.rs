@@ -580,12 +580,18 @@ pub fn train(
                     None => {
                         let norm = Normaliser::from_fleet(replay.state_scale());
                         // Trained online, the identifier never finishes, so there is no
-                        // imagination-encoder phase after it: one encoder reads both.
+                        // imagination-encoder phase after it: one encoder reads both, and
+                        // L_cons, if weighed for that phase, waits with it.
+                        let phase = config.egodyn.imagination_updates > 0;
                         let egodyn_config = EgoDynConfig {
                             updates: (rc.env_steps - step) / rc.train_every + 1,
                             seed: rc.seed,
                             imagination_updates: 0,
-                            alpha_consistency: 0.0,
+                            alpha_consistency: if phase {
+                                0.0
+                            } else {
+                                config.egodyn.alpha_consistency
+                            },
                             ..config.egodyn.clone()
                         };
                         EgoDynamics::new(egodyn_config, norm, &device)?

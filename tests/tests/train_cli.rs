@@ -372,6 +372,28 @@ fn a_pretrained_ego_dynamics_module_is_used_frozen() {
         driven,
         "the same seed drives the same episodes"
     );
+    let on_threads = |threads: usize| {
+        dynadreamer_train::egodyn_cmd::collect_with_agent(
+            &run,
+            &dynadreamer_core::sim::env::VehicleChoice::TrainPool,
+            3,
+            7,
+            true,
+            threads,
+            |_| {},
+        )
+        .unwrap()
+    };
+    let one = on_threads(1);
+    assert_eq!(
+        one.episodes, driven.episodes,
+        "the training file's episodes"
+    );
+    assert_eq!(
+        one,
+        on_threads(3),
+        "one thread and three drive the same episodes"
+    );
     let err = dynadreamer_train::egodyn_cmd::collect_cmd(3, &again, 7, Some(64), Some(&run))
         .unwrap_err()
         .to_string();

@@ -215,7 +215,8 @@ impl EgoDynConfig {
     /// residual reads the last 8 executed actions and only the velocities of x_t, L_aux rolls
     /// out K_pred = 12 steps, α_param = 0.3, the ODE reads the actions through learnt
     /// actuator lags and drive/brake gains, and an imagination encoder reads imagined windows
-    /// after 1000 updates of its own (session 14).
+    /// after 1000 updates of its own, with α_cons = 1 in them (session 14). With
+    /// `imagination_updates = 0` that α_cons would weigh L_cons on the shared encoder.
     pub fn cpu() -> Self {
         Self {
             updates: 4500,
