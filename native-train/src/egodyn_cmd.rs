@@ -327,25 +327,14 @@ pub fn train_cmd(
     };
     let model = EgoDynamics::new(identifier_config, norm, &device)?;
     let mut trainer = Trainer::new(model, &data)?;
-    let mut log = std::fs::File::create({
-        std::fs::create_dir_all(out)?;
-        out.join("metrics.jsonl")
-    })?;
+    std::fs::create_dir_all(out)?;
+    let mut log = std::fs::File::create(out.join("metrics.jsonl"))?;
     let (mut seconds, aux, param) =
         run_updates(&mut trainer, &data, out, &mut log, variant.name())?;
     if config.imagination_updates > 0 {
         let model = trainer.model.with_imagination_encoder(config.clone())?;
         trainer = Trainer::imagination_only(model, &data)?;
-        // With K_pred = 1 (`single-step`) the rollout reaches no imagined window: the copy
-        // has nothing to learn and stays the identifier's.
-        if config.k_pred >= 2 {
-            seconds += run_updates(&mut trainer, &data, out, &mut log, "imagination encoder")?.0;
-        } else {
-            write_atomic(
-                &out.join("weights.safetensors"),
-                &trainer.model.to_safetensors()?,
-            )?;
-        }
+        seconds += run_updates(&mut trainer, &data, out, &mut log, "imagination encoder")?.0;
     }
     let actuators = trainer
         .model
@@ -447,7 +436,6 @@ pub fn distil_cmd(
     } else {
         data.to_vec()
     };
-    let all = load_files(&files)?;
     for set in sets {
         let key = set.split('=').next().unwrap_or_default().trim();
         if !DISTIL_SETTINGS.contains(&key) {
@@ -467,6 +455,7 @@ pub fn distil_cmd(
             config.k_pred
         );
     }
+    let all = load_files(&files)?;
     let model = model.with_imagination_encoder(config.clone())?;
     std::fs::create_dir_all(out)?;
     let mut log = std::fs::File::create(out.join("metrics.jsonl"))?;

@@ -459,10 +459,9 @@ impl EgoDynamics {
             })
             .collect();
         tensors.extend(copies);
-        let norm = Normaliser::from_tensors(&tensors)?;
         Self::build(
             config,
-            norm,
+            self.norm.clone(),
             Params::loaded(tensors, &self.device),
             &self.device,
         )

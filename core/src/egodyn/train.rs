@@ -61,10 +61,17 @@ impl Trainer {
             .map(|(_, v)| v)
             .collect();
         let c = &model.config;
+        // With K_pred = 1 (`single-step`) the rollout reaches no imagined window: nothing to
+        // learn, so no updates, and the copy stays the identifier's.
+        let updates = if c.k_pred >= 2 {
+            c.imagination_updates
+        } else {
+            0
+        };
         let schedule = (
             RolloutContext::Refreshed,
             c.imagination_learning_rate,
-            c.imagination_updates,
+            updates,
         );
         Self::over(model, vars, data, schedule)
     }
@@ -111,7 +118,7 @@ impl Trainer {
     }
 
     /// The updates the learning-rate schedule spans (`config.updates`, or
-    /// `config.imagination_updates` for the imagination encoder).
+    /// `config.imagination_updates` for the imagination encoder, 0 with K_pred = 1).
     pub fn planned_updates(&self) -> usize {
         self.planned
     }
