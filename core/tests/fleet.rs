@@ -156,3 +156,91 @@ fn invalid_specs_are_rejected_naming_the_field() {
         "{err}"
     );
 }
+
+#[test]
+fn a_scaled_vehicle_keeps_its_ratios_and_changes_its_size() {
+    let tt = fleet::vehicle("TT").unwrap();
+    let same = tt.scaled(1.0);
+    assert_eq!(same.name, "TT*1.00");
+    assert_eq!(
+        VehicleSpec {
+            name: tt.name.clone(),
+            ..same
+        },
+        tt
+    );
+    let small = tt.scaled(0.6);
+    small.validate().unwrap();
+    let (a, b) = (
+        VehicleInstance::nominal(&tt).theta(),
+        VehicleInstance::nominal(&small).theta(),
+    );
+    let close =
+        |x: f64, y: f64, what: &str| assert!((x / y - 1.0).abs() < 1e-9, "{what}: {x} vs {y}");
+    close(b.lf, 0.6 * a.lf, "lf");
+    close(b.lr, 0.6 * a.lr, "lr");
+    close(b.m, 0.36 * a.m, "m");
+    close(b.iz, 0.36 * 0.36 * a.iz, "iz");
+    // What the motion pins stays the vehicle's own: C/m and I_z/(m·lf·lr); C·l/I_z grows as 1/s.
+    close(b.cf / b.m, a.cf / a.m, "cf/m");
+    close(b.cr / b.m, a.cr / a.m, "cr/m");
+    close(
+        b.iz / (b.m * b.lf * b.lr),
+        a.iz / (a.m * a.lf * a.lr),
+        "dynamic index",
+    );
+    close(b.lf * b.cf / b.iz, a.lf * a.cf / a.iz / 0.6, "lf*cf/iz");
+    close(
+        small.drive_power / small.mass,
+        tt.drive_power / tt.mass,
+        "power per kg",
+    );
+    assert_eq!(b.delta_max, a.delta_max);
+}
+
+#[test]
+fn the_scaled_pool_reaches_the_microlinos_size_and_keeps_half_the_pool_as_it_is() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let pool: Vec<String> = fleet::training_pool().into_iter().map(|v| v.name).collect();
+    let microlino = VehicleInstance::nominal(&fleet::vehicle("Microlino").unwrap()).theta();
+    let (mut unscaled, mut below) = (0, [0usize; 3]);
+    let draws = 4000;
+    for _ in 0..draws {
+        let spec = fleet::scaled_pool_vehicle(&mut rng);
+        spec.validate().unwrap();
+        if pool.contains(&spec.name) {
+            unscaled += 1;
+            continue;
+        }
+        let (base, scale) = spec.name.split_once('*').expect("a scaled name");
+        let scale: f64 = scale.parse().unwrap();
+        assert!(pool.iter().any(|n| n == base), "{base}");
+        let (lo, hi) = fleet::SCALE_RANGE;
+        assert!(scale >= lo - 0.005 && scale <= hi + 0.005, "{scale}");
+        let t = VehicleInstance::nominal(&spec).theta();
+        for (k, (x, micro)) in [
+            (t.m, microlino.m),
+            (t.iz, microlino.iz),
+            (t.cf, microlino.cf),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            below[k] += usize::from(x < micro);
+        }
+    }
+    let share = unscaled as f64 / draws as f64;
+    assert!(
+        (share - fleet::UNSCALED_SHARE).abs() < 0.03,
+        "unscaled share {share}"
+    );
+    // The paper's pool has no vehicle below the Microlino's m, I_z or C_f; the scaled one does.
+    for (k, n) in below.iter().enumerate() {
+        assert!(
+            *n > draws / 50,
+            "parameter {k}: {n} of {draws} draws below the Microlino"
+        );
+    }
+    let draw = || fleet::scaled_pool_vehicle(&mut ChaCha8Rng::seed_from_u64(3));
+    assert_eq!(draw(), draw());
+}

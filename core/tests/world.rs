@@ -562,3 +562,38 @@ fn a_waiting_ego_at_its_line_does_not_hold_back_the_traffic_it_waits_for() {
         "an ego that is itself refused is ordered by who waited longer, not given way"
     );
 }
+
+#[test]
+fn the_scaled_pool_drives_scaled_vehicles_deterministically() {
+    let mut env = DrivingEnv::new(EnvConfig::new(Scenario::Urban)).unwrap();
+    let options = ResetOptions {
+        vehicle: VehicleChoice::parse("scaled-pool").unwrap(),
+        randomise: true,
+    };
+    assert_eq!(
+        VehicleChoice::pool("scaled-pool"),
+        Some(VehicleChoice::ScaledPool)
+    );
+    assert_eq!(VehicleChoice::pool("Microlino"), None);
+    let mut scaled = 0;
+    for seed in 0..12 {
+        let (_, info) = env.reset(seed, &options).unwrap();
+        let vehicle = env.chassis().unwrap().vehicle();
+        assert_eq!(info.vehicle, vehicle.base.name);
+        if let Some((_, s)) = info.vehicle.split_once('*') {
+            scaled += 1;
+            let s: f64 = s.parse().unwrap();
+            assert!((0.595..=1.155).contains(&s), "{}", info.vehicle);
+        }
+        // θ* is the scaled instance's, and the expert drives it.
+        assert_eq!(info.theta, vehicle.theta());
+    }
+    assert!((3..=9).contains(&scaled), "{scaled} of 12 scaled");
+    let first = expert_episode(&mut env, 5, &options);
+    assert_eq!(first, expert_episode(&mut env, 5, &options));
+    assert!(
+        first.1 > 20,
+        "the expert drove a scaled-pool vehicle {} steps",
+        first.1
+    );
+}

@@ -91,30 +91,29 @@ const ZERO_SHOT_SEED_OFFSET: u64 = 2_000_000;
 
 /// `egodyn collect`: `episodes` training episodes and a quarter as many of each evaluation set,
 /// with the BEV frames at `bev` pixels if given (the world model's offline data); driven by the
-/// expert with exploratory noise, or by the trained agent of the run folder `agent`.
+/// expert with exploratory noise, or by the trained agent of the run folder `agent`. The
+/// training file's vehicles come from `pool` (`train-pool` or `scaled-pool`).
 pub fn collect_cmd(
     episodes: usize,
     out: &Path,
     seed: u64,
     bev: Option<usize>,
     agent: Option<&Path>,
+    pool: &str,
 ) -> Result<CollectReport> {
     let start = Instant::now();
     if agent.is_some() && bev.is_some() {
         bail!("egodyn collect: --bev records the expert's driving; drop it with --agent");
     }
+    let Some(pool) = VehicleChoice::pool(pool) else {
+        bail!("egodyn collect: --pool `{pool}`: expected train-pool or scaled-pool");
+    };
     let (eval, zero) = eval_paths(out);
     let eval_episodes = (episodes / 4).max(1);
     // The agent samples its actions for the training file, as it acts in training, and takes
     // the actor's mean for the evaluation files, as `eval` and the demo drive.
     let jobs = [
-        (
-            out.to_path_buf(),
-            VehicleChoice::TrainPool,
-            episodes,
-            seed,
-            true,
-        ),
+        (out.to_path_buf(), pool, episodes, seed, true),
         (
             eval,
             VehicleChoice::TrainPool,

@@ -168,6 +168,11 @@ enum EgodynCommand {
         /// as in training, instead of the expert with exploratory noise.
         #[arg(long)]
         agent: Option<String>,
+        /// The training file's vehicles: `train-pool` (the paper's 17 randomised variants) or
+        /// `scaled-pool` (half of them also scaled geometrically, x0.6-1.15: a wider chassis
+        /// pool). The evaluation files always hold the training pool and the zero-shot pair.
+        #[arg(long, default_value = "train-pool")]
+        pool: String,
     },
     /// Train the module; writes weights.safetensors, metrics.jsonl and run.json into DIR.
     Train {
@@ -706,6 +711,7 @@ fn egodyn(what: EgodynCommand) -> Result<()> {
             seed,
             bev,
             agent,
+            pool,
         } => {
             let report = egodyn_cmd::collect_cmd(
                 episodes,
@@ -713,6 +719,7 @@ fn egodyn(what: EgodynCommand) -> Result<()> {
                 seed,
                 bev,
                 agent.as_deref().map(Path::new),
+                &pool,
             )?;
             for (path, episodes, steps) in &report.files {
                 println!("{path}: {episodes} episodes, {steps} steps");

@@ -71,6 +71,15 @@ pub struct RunConfig {
     /// training one from scratch on the replay. Empty: from scratch.
     #[serde(default)]
     pub pretrained_egodyn: String,
+    /// The vehicles the agent drives in training: `train-pool` (the paper's 17 randomised
+    /// variants) or `scaled-pool` (half of them also scaled geometrically,
+    /// `fleet::scaled_pool_vehicle`), the wider pool an identifier may be trained on.
+    #[serde(default = "train_pool")]
+    pub vehicles: String,
+}
+
+fn train_pool() -> String {
+    "train-pool".into()
 }
 
 impl TrainConfig {
@@ -107,6 +116,7 @@ impl TrainConfig {
                 log_every: 1,
                 checkpoint_every: 64,
                 pretrained_egodyn: String::new(),
+                vehicles: train_pool(),
             },
             _ => RunConfig {
                 scenario: "urban".into(),
@@ -121,6 +131,7 @@ impl TrainConfig {
                 log_every: 10,
                 checkpoint_every: 2_000,
                 pretrained_egodyn: String::new(),
+                vehicles: train_pool(),
             },
         };
         Ok(Self {
@@ -375,6 +386,12 @@ pub fn train(
 ) -> Result<TrainSummary> {
     let rc = &config.run;
     let scenario = Scenario::parse(&rc.scenario).map_err(anyhow::Error::msg)?;
+    let Some(pool) = VehicleChoice::pool(&rc.vehicles) else {
+        bail!(
+            "run.vehicles `{}`: expected train-pool or scaled-pool",
+            rc.vehicles
+        );
+    };
     if rc.imagination_context == 0
         || rc.imagination_context + rc.imagination_horizon > config.wm.seq_len
     {
@@ -414,7 +431,7 @@ pub fn train(
     let image = config.wm.tokenizer.image;
     let mut env = DrivingEnv::new(EnvConfig::new(scenario).with_bev_size(image))?;
     let options = ResetOptions {
-        vehicle: VehicleChoice::TrainPool,
+        vehicle: pool,
         randomise: true,
     };
     let wm_params = Params::seeded(rc.seed, &device);

@@ -19,7 +19,7 @@ fn scratch(name: &str) -> PathBuf {
 fn collect_train_eval_writes_what_the_issue_names() {
     let dir = scratch("e2e");
     let data = dir.join("d.safetensors");
-    let report = egodyn_cmd::collect_cmd(8, &data, 5, Some(64), None).unwrap();
+    let report = egodyn_cmd::collect_cmd(8, &data, 5, Some(64), None, "train-pool").unwrap();
     assert_eq!(report.files.len(), 3);
     let (eval, zero) = egodyn_cmd::eval_paths(&data);
     assert!(data.exists() && eval.exists() && zero.exists());
@@ -122,6 +122,10 @@ fn bad_inputs_are_clear_errors() {
     assert!(Variant::parse("tiny")
         .unwrap_err()
         .contains("full, no-ode or single-step"));
+    let pool = dir.join("pool.safetensors");
+    let err = egodyn_cmd::collect_cmd(1, &pool, 0, None, None, "Microlino").unwrap_err();
+    assert!(format!("{err:#}").contains("--pool `Microlino`"), "{err:#}");
+    assert!(!pool.exists());
     let missing = egodyn_cmd::load_data(&dir.join("nope.safetensors")).unwrap_err();
     assert!(format!("{missing:#}").contains("nope.safetensors"));
     let broken = dir.join("broken.safetensors");

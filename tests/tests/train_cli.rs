@@ -57,6 +57,29 @@ fn overrides_are_typed_and_unknown_keys_are_named() {
             .imagination_repeats,
         1
     );
+    // So does one saved before `run.vehicles`: the paper's training pool.
+    assert_eq!(c.run.vehicles, "train-pool");
+    let older: String = text
+        .lines()
+        .filter(|l| !l.starts_with("vehicles"))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    assert_ne!(older, text);
+    assert_eq!(
+        TrainConfig::from_toml(&older).unwrap().run.vehicles,
+        "train-pool"
+    );
+    // An unknown pool is named before anything is written.
+    let bus = base
+        .with_overrides(&["run.vehicles=\"bus-pool\"".into()])
+        .unwrap();
+    let dir = std::env::temp_dir().join(format!("dd-pool-{}", std::process::id()));
+    let err = format!("{:#}", train(&bus, &dir, false, |_, _| {}).unwrap_err());
+    assert!(
+        err.contains("run.vehicles") && err.contains("bus-pool"),
+        "{err}"
+    );
+    assert!(!dir.exists());
     let stray = format!("{text}\n[extra]\nx = 1\n");
     assert!(TrainConfig::from_toml(&stray).is_err());
     assert!(TrainConfig::preset("huge").is_err());
@@ -303,7 +326,7 @@ fn a_pretrained_ego_dynamics_module_is_used_frozen() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let data = dir.join("ego.safetensors");
-    dynadreamer_train::egodyn_cmd::collect_cmd(4, &data, 3, None, None).unwrap();
+    dynadreamer_train::egodyn_cmd::collect_cmd(4, &data, 3, None, None, "train-pool").unwrap();
     let ego_dir = dir.join("egodyn");
     let info = dynadreamer_train::egodyn_cmd::train_cmd(
         std::slice::from_ref(&data),
@@ -351,8 +374,15 @@ fn a_pretrained_ego_dynamics_module_is_used_frozen() {
     // The trained agent can drive the ego-dynamics collection, and a module trains on both
     // files at once.
     let agent_data = dir.join("agent.safetensors");
-    let report =
-        dynadreamer_train::egodyn_cmd::collect_cmd(3, &agent_data, 7, None, Some(&run)).unwrap();
+    let report = dynadreamer_train::egodyn_cmd::collect_cmd(
+        3,
+        &agent_data,
+        7,
+        None,
+        Some(&run),
+        "train-pool",
+    )
+    .unwrap();
     let counts: Vec<usize> = report.files.iter().map(|f| f.1).collect();
     assert_eq!(counts, [3, 1, 1], "{report:?}");
     let read = |path: &std::path::Path| dynadreamer_train::egodyn_cmd::load_data(path).unwrap();
@@ -366,7 +396,8 @@ fn a_pretrained_ego_dynamics_module_is_used_frozen() {
     let zero = read(&zero_path);
     assert!(["Fusorosa", "Microlino"].contains(&zero.episodes[0].vehicle.as_str()));
     let again = dir.join("again.safetensors");
-    dynadreamer_train::egodyn_cmd::collect_cmd(3, &again, 7, None, Some(&run)).unwrap();
+    dynadreamer_train::egodyn_cmd::collect_cmd(3, &again, 7, None, Some(&run), "train-pool")
+        .unwrap();
     assert_eq!(
         read(&again),
         driven,
@@ -394,9 +425,16 @@ fn a_pretrained_ego_dynamics_module_is_used_frozen() {
         on_threads(3),
         "one thread and three drive the same episodes"
     );
-    let err = dynadreamer_train::egodyn_cmd::collect_cmd(3, &again, 7, Some(64), Some(&run))
-        .unwrap_err()
-        .to_string();
+    let err = dynadreamer_train::egodyn_cmd::collect_cmd(
+        3,
+        &again,
+        7,
+        Some(64),
+        Some(&run),
+        "train-pool",
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("--bev"), "{err}");
     let both_dir = dir.join("egodyn-both");
     let both = dynadreamer_train::egodyn_cmd::train_cmd(

@@ -73,18 +73,31 @@ pub enum VehicleChoice {
     TrainPool,
     /// Fusorosa or Microlino, per episode.
     ZeroShot,
+    /// A training-pool vehicle, per episode, at its size or geometrically scaled
+    /// ([`fleet::scaled_pool_vehicle`]): the identifier's wider chassis pool.
+    ScaledPool,
     /// A custom vehicle.
     Custom(Box<VehicleSpec>),
 }
 
 impl VehicleChoice {
-    /// `train-pool`, `zero-shot`, or a fleet vehicle's name.
+    /// `train-pool`, `zero-shot`, `scaled-pool`, or a fleet vehicle's name.
     pub fn parse(name: &str) -> Result<Self, SpecError> {
         Ok(match name {
             "train-pool" => VehicleChoice::TrainPool,
             "zero-shot" => VehicleChoice::ZeroShot,
+            "scaled-pool" => VehicleChoice::ScaledPool,
             other => VehicleChoice::Named(fleet::vehicle(other)?.name),
         })
+    }
+
+    /// A pool of training vehicles by name: `train-pool` or `scaled-pool`; `None` otherwise.
+    pub fn pool(name: &str) -> Option<Self> {
+        match name {
+            "train-pool" => Some(VehicleChoice::TrainPool),
+            "scaled-pool" => Some(VehicleChoice::ScaledPool),
+            _ => None,
+        }
     }
 }
 
@@ -305,6 +318,7 @@ impl DrivingEnv {
                 let pair = fleet::zero_shot_pair();
                 pair[rng.random_range(0..pair.len() as u32) as usize].clone()
             }
+            VehicleChoice::ScaledPool => fleet::scaled_pool_vehicle(&mut rng),
         };
         let vehicle = if options.randomise {
             VehicleInstance::randomised(&spec, &mut rng)

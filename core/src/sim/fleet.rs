@@ -417,6 +417,34 @@ impl VehicleSpec {
         toml::to_string(self).expect("a vehicle spec always serialises")
     }
 
+    /// The same vehicle built `scale` times as large (a synthetic fleet member): every length
+    /// (body, wheelbase, lf, lr, CoM height, tracks, tire relaxation length) × s, the mass and
+    /// the frontal area × s², so that mass per footprint, I_z/(m·lf·lr), the cornering stiffness
+    /// per newton of load (hence C/m), power per kilogram, accelerations, steering and δmax stay
+    /// the vehicle's own. The name records the scale (`TT*0.62`).
+    pub fn scaled(&self, scale: f64) -> Self {
+        let area = scale * scale;
+        let mut tire = self.tire;
+        tire.relaxation_length *= scale;
+        Self {
+            name: format!("{}*{scale:.2}", self.name),
+            length: self.length * scale,
+            width: self.width * scale,
+            wheelbase: self.wheelbase * scale,
+            lf: self.lf * scale,
+            lr: self.lr * scale,
+            mass: self.mass * area,
+            iz: self.iz * area * area,
+            cg_height: self.cg_height * scale,
+            track_front: self.track_front * scale,
+            track_rear: self.track_rear * scale,
+            tire,
+            drive_power: self.drive_power * area,
+            frontal_area: self.frontal_area * area,
+            ..self.clone()
+        }
+    }
+
     /// Checks every physical constraint the chassis relies on.
     pub fn validate(&self) -> Result<(), SpecError> {
         let bad = |field: &'static str, problem: String| SpecError::Invalid {
@@ -735,6 +763,26 @@ pub fn training_pool() -> Vec<VehicleSpec> {
         .into_iter()
         .filter(|v| v.split == Split::Train)
         .collect()
+}
+
+/// Range of the geometric scale s of [`scaled_pool_vehicle`], drawn log-uniformly: from a
+/// city car's footprint (TT × 0.6 has a 1.6 m wheelbase) to a long van's.
+pub const SCALE_RANGE: (f64, f64) = (0.6, 1.15);
+/// Share of [`scaled_pool_vehicle`]'s draws that keep the training vehicle at its own size.
+pub const UNSCALED_SHARE: f64 = 0.5;
+
+/// A synthetic vehicle for a wider chassis pool (results/egodyn/s15/README.md): a
+/// training-pool vehicle, kept at its size with probability [`UNSCALED_SHARE`], otherwise
+/// scaled geometrically by s from [`SCALE_RANGE`] ([`VehicleSpec::scaled`]). Draws from `rng`
+/// before the paper's randomisation does.
+pub fn scaled_pool_vehicle(rng: &mut impl RngCore) -> VehicleSpec {
+    let pool = training_pool();
+    let base = &pool[(uniform(rng, 0.0, 1.0) * pool.len() as f64) as usize % pool.len()];
+    if uniform(rng, 0.0, 1.0) < UNSCALED_SHARE {
+        return base.clone();
+    }
+    let (lo, hi) = SCALE_RANGE;
+    base.scaled(uniform(rng, lo.ln(), hi.ln()).exp())
 }
 
 /// The two zero-shot vehicles (Fusorosa, Microlino).
