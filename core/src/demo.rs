@@ -312,7 +312,8 @@ pub struct Session {
 }
 
 impl Session {
-    /// A session on `scenario` with `vehicle` (a fleet name, `train-pool` or `zero-shot`).
+    /// A session on `scenario` with `vehicle` (a fleet name, `train-pool`, `scaled-pool` or
+    /// `zero-shot`).
     pub fn new(
         models: Models,
         scenario: &str,

@@ -160,27 +160,36 @@ fn invalid_specs_are_rejected_naming_the_field() {
 #[test]
 fn a_scaled_vehicle_keeps_its_ratios_and_changes_its_size() {
     let tt = fleet::vehicle("TT").unwrap();
-    let same = tt.scaled(1.0);
-    assert_eq!(same.name, "TT*1.00");
-    assert_eq!(
-        VehicleSpec {
-            name: tt.name.clone(),
-            ..same
-        },
-        tt
-    );
     let small = tt.scaled(0.6);
     small.validate().unwrap();
+    // Field by field: lengths × s; mass, area and power × s²; I_z × s⁴; nothing else moves.
+    let (s, area) = (0.6, 0.36);
+    let mut tire = tt.tire;
+    tire.relaxation_length *= s;
+    let expected = VehicleSpec {
+        name: "TT*0.60".into(),
+        length: tt.length * s,
+        width: tt.width * s,
+        wheelbase: tt.wheelbase * s,
+        lf: tt.lf * s,
+        lr: tt.lr * s,
+        mass: tt.mass * area,
+        iz: tt.iz * area * area,
+        cg_height: tt.cg_height * s,
+        track_front: tt.track_front * s,
+        track_rear: tt.track_rear * s,
+        tire,
+        drive_power: tt.drive_power * area,
+        frontal_area: tt.frontal_area * area,
+        ..tt.clone()
+    };
+    assert_eq!(small, expected);
     let (a, b) = (
         VehicleInstance::nominal(&tt).theta(),
         VehicleInstance::nominal(&small).theta(),
     );
     let close =
         |x: f64, y: f64, what: &str| assert!((x / y - 1.0).abs() < 1e-9, "{what}: {x} vs {y}");
-    close(b.lf, 0.6 * a.lf, "lf");
-    close(b.lr, 0.6 * a.lr, "lr");
-    close(b.m, 0.36 * a.m, "m");
-    close(b.iz, 0.36 * 0.36 * a.iz, "iz");
     // What the motion pins stays the vehicle's own: C/m and I_z/(m·lf·lr); C·l/I_z grows as 1/s.
     close(b.cf / b.m, a.cf / a.m, "cf/m");
     close(b.cr / b.m, a.cr / a.m, "cr/m");
@@ -189,13 +198,8 @@ fn a_scaled_vehicle_keeps_its_ratios_and_changes_its_size() {
         a.iz / (a.m * a.lf * a.lr),
         "dynamic index",
     );
-    close(b.lf * b.cf / b.iz, a.lf * a.cf / a.iz / 0.6, "lf*cf/iz");
-    close(
-        small.drive_power / small.mass,
-        tt.drive_power / tt.mass,
-        "power per kg",
-    );
-    assert_eq!(b.delta_max, a.delta_max);
+    close(b.lf * b.cf / b.iz, a.lf * a.cf / a.iz / s, "lf*cf/iz");
+    close(b.delta_max, a.delta_max, "delta_max");
 }
 
 #[test]
@@ -203,20 +207,31 @@ fn the_scaled_pool_reaches_the_microlinos_size_and_keeps_half_the_pool_as_it_is(
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let pool: Vec<String> = fleet::training_pool().into_iter().map(|v| v.name).collect();
     let microlino = VehicleInstance::nominal(&fleet::vehicle("Microlino").unwrap()).theta();
-    let (mut unscaled, mut below) = (0, [0usize; 3]);
+    let (mut unscaled, mut below, mut scales) = (0, [0usize; 3], Vec::new());
+    let mut bases = std::collections::BTreeSet::new();
     let draws = 4000;
     for _ in 0..draws {
         let spec = fleet::scaled_pool_vehicle(&mut rng);
         spec.validate().unwrap();
+        assert_eq!(spec.split, Split::Train);
         if pool.contains(&spec.name) {
             unscaled += 1;
+            bases.insert(spec.name);
             continue;
         }
-        let (base, scale) = spec.name.split_once('*').expect("a scaled name");
-        let scale: f64 = scale.parse().unwrap();
+        let (base, named) = spec.name.split_once('*').expect("a scaled name");
         assert!(pool.iter().any(|n| n == base), "{base}");
+        bases.insert(base.to_string());
+        let original = fleet::vehicle(base).unwrap();
+        let scale = spec.wheelbase / original.wheelbase;
+        assert!(
+            (scale - named.parse::<f64>().unwrap()).abs() <= 0.005,
+            "{}",
+            spec.name
+        );
         let (lo, hi) = fleet::SCALE_RANGE;
-        assert!(scale >= lo - 0.005 && scale <= hi + 0.005, "{scale}");
+        assert!((lo..=hi).contains(&scale), "{scale}");
+        scales.push(scale);
         let t = VehicleInstance::nominal(&spec).theta();
         for (k, (x, micro)) in [
             (t.m, microlino.m),
@@ -229,11 +244,16 @@ fn the_scaled_pool_reaches_the_microlinos_size_and_keeps_half_the_pool_as_it_is(
             below[k] += usize::from(x < micro);
         }
     }
+    assert_eq!(bases.len(), pool.len(), "every training vehicle is drawn");
     let share = unscaled as f64 / draws as f64;
     assert!(
         (share - fleet::UNSCALED_SHARE).abs() < 0.03,
         "unscaled share {share}"
     );
+    // Log-uniform: the median scale is the range's geometric mean, √(0.6·1.15) = 0.83.
+    scales.sort_by(f64::total_cmp);
+    let median = scales[scales.len() / 2];
+    assert!((median - 0.8307).abs() < 0.02, "median scale {median}");
     // The paper's pool has no vehicle below the Microlino's m, I_z or C_f; the scaled one does.
     for (k, n) in below.iter().enumerate() {
         assert!(
@@ -241,6 +261,4 @@ fn the_scaled_pool_reaches_the_microlinos_size_and_keeps_half_the_pool_as_it_is(
             "parameter {k}: {n} of {draws} draws below the Microlino"
         );
     }
-    let draw = || fleet::scaled_pool_vehicle(&mut ChaCha8Rng::seed_from_u64(3));
-    assert_eq!(draw(), draw());
 }

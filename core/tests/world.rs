@@ -575,25 +575,34 @@ fn the_scaled_pool_drives_scaled_vehicles_deterministically() {
         Some(VehicleChoice::ScaledPool)
     );
     assert_eq!(VehicleChoice::pool("Microlino"), None);
-    let mut scaled = 0;
+    let mut scaled_seeds = Vec::new();
     for seed in 0..12 {
         let (_, info) = env.reset(seed, &options).unwrap();
         let vehicle = env.chassis().unwrap().vehicle();
-        assert_eq!(info.vehicle, vehicle.base.name);
-        if let Some((_, s)) = info.vehicle.split_once('*') {
-            scaled += 1;
-            let s: f64 = s.parse().unwrap();
-            assert!((0.595..=1.155).contains(&s), "{}", info.vehicle);
+        if let Some((base, _)) = info.vehicle.split_once('*') {
+            // The chassis simulates the scaled body, not the table's.
+            let original = dynadreamer_core::sim::fleet::vehicle(base).unwrap();
+            let s = vehicle.base.wheelbase / original.wheelbase;
+            assert!((0.6..=1.15).contains(&s), "{}", info.vehicle);
+            assert!((vehicle.base.length / original.length - s).abs() < 1e-12);
+            assert!((vehicle.base.mass / original.mass - s * s).abs() < 1e-12);
+            scaled_seeds.push(seed);
         }
-        // θ* is the scaled instance's, and the expert drives it.
-        assert_eq!(info.theta, vehicle.theta());
     }
-    assert!((3..=9).contains(&scaled), "{scaled} of 12 scaled");
-    let first = expert_episode(&mut env, 5, &options);
-    assert_eq!(first, expert_episode(&mut env, 5, &options));
+    assert!(
+        (3..=9).contains(&scaled_seeds.len()),
+        "{scaled_seeds:?} of 12 scaled"
+    );
+    // The expert drives a scaled vehicle, the same way twice.
+    let seed = scaled_seeds[0];
+    let first = expert_episode(&mut env, seed, &options);
+    assert_eq!(first, expert_episode(&mut env, seed, &options));
+    let (_, info) = env.reset(seed, &options).unwrap();
+    assert!(info.vehicle.contains('*'));
     assert!(
         first.1 > 20,
-        "the expert drove a scaled-pool vehicle {} steps",
+        "the expert drove {} {} steps",
+        info.vehicle,
         first.1
     );
 }

@@ -45,7 +45,7 @@ enum Command {
     Rollout {
         #[arg(long, default_value = "urban")]
         scenario: String,
-        /// A fleet vehicle name, train-pool or zero-shot.
+        /// A fleet vehicle name, train-pool, scaled-pool or zero-shot.
         #[arg(long, default_value = "train-pool")]
         vehicle: String,
         #[arg(long, default_value = "expert")]
@@ -169,8 +169,8 @@ enum EgodynCommand {
         #[arg(long)]
         agent: Option<String>,
         /// The training file's vehicles: `train-pool` (the paper's 17 randomised variants) or
-        /// `scaled-pool` (half of them also scaled geometrically, x0.6-1.15: a wider chassis
-        /// pool). The evaluation files always hold the training pool and the zero-shot pair.
+        /// `scaled-pool` (half the draws also scaled geometrically, x0.6-1.15: a wider
+        /// chassis pool). The evaluation files always hold the training pool and the zero-shot pair.
         #[arg(long, default_value = "train-pool")]
         pool: String,
     },

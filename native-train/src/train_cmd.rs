@@ -72,7 +72,7 @@ pub struct RunConfig {
     #[serde(default)]
     pub pretrained_egodyn: String,
     /// The vehicles the agent drives in training: `train-pool` (the paper's 17 randomised
-    /// variants) or `scaled-pool` (half of them also scaled geometrically,
+    /// variants) or `scaled-pool` (half the draws also scaled geometrically,
     /// `fleet::scaled_pool_vehicle`), the wider pool an identifier may be trained on.
     #[serde(default = "train_pool")]
     pub vehicles: String,

@@ -117,6 +117,25 @@ fn collect_train_eval_writes_what_the_issue_names() {
 }
 
 #[test]
+fn the_scaled_pool_fills_the_training_file_only() {
+    let dir = scratch("scaled");
+    let data = dir.join("s.safetensors");
+    egodyn_cmd::collect_cmd(3, &data, 2, None, None, "scaled-pool").unwrap();
+    let names = |path: &std::path::Path| -> Vec<String> {
+        let d = egodyn_cmd::load_data(path).unwrap();
+        d.episodes.into_iter().map(|e| e.vehicle).collect()
+    };
+    let train = names(&data);
+    assert!(train.iter().any(|v| v.contains('*')), "{train:?}");
+    let (eval, zero) = egodyn_cmd::eval_paths(&data);
+    for path in [eval, zero] {
+        let held_out = names(&path);
+        assert!(held_out.iter().all(|v| !v.contains('*')), "{held_out:?}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn bad_inputs_are_clear_errors() {
     let dir = scratch("bad");
     assert!(Variant::parse("tiny")

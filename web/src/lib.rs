@@ -132,8 +132,8 @@ impl Demo {
         })
     }
 
-    /// Starts an episode: `scenario` urban | highway, `vehicle` a fleet name, `train-pool` or
-    /// `zero-shot`, `horizon` imagined frames per tick.
+    /// Starts an episode: `scenario` urban | highway, `vehicle` a fleet name, `train-pool`,
+    /// `scaled-pool` or `zero-shot`, `horizon` imagined frames per tick.
     pub fn reset(
         &mut self,
         scenario: &str,

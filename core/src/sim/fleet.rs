@@ -766,15 +766,18 @@ pub fn training_pool() -> Vec<VehicleSpec> {
 }
 
 /// Range of the geometric scale s of [`scaled_pool_vehicle`], drawn log-uniformly: from a
-/// city car's footprint (TT × 0.6 has a 1.6 m wheelbase) to a long van's.
+/// city car's footprint (TT × 0.6 has a 1.6 m wheelbase) to beyond the Firetruck's (× 1.15: a
+/// 5.75 m wheelbase, 10.4 m long, bus length).
 pub const SCALE_RANGE: (f64, f64) = (0.6, 1.15);
 /// Share of [`scaled_pool_vehicle`]'s draws that keep the training vehicle at its own size.
 pub const UNSCALED_SHARE: f64 = 0.5;
 
-/// A synthetic vehicle for a wider chassis pool (results/egodyn/s15/README.md): a
+/// A synthetic vehicle for a wider chassis pool (results/egodyn/README.md, session 15): a
 /// training-pool vehicle, kept at its size with probability [`UNSCALED_SHARE`], otherwise
 /// scaled geometrically by s from [`SCALE_RANGE`] ([`VehicleSpec::scaled`]). Draws from `rng`
-/// before the paper's randomisation does.
+/// before the paper's randomisation does (whose CoM offsets stay in metres, so they weigh
+/// more on a small vehicle). The zero-shot pair is never drawn, though scaled vehicles come
+/// near its sizes: that is the point.
 pub fn scaled_pool_vehicle(rng: &mut impl RngCore) -> VehicleSpec {
     let pool = training_pool();
     let base = &pool[(uniform(rng, 0.0, 1.0) * pool.len() as f64) as usize % pool.len()];
@@ -782,7 +785,8 @@ pub fn scaled_pool_vehicle(rng: &mut impl RngCore) -> VehicleSpec {
         return base.clone();
     }
     let (lo, hi) = SCALE_RANGE;
-    base.scaled(uniform(rng, lo.ln(), hi.ln()).exp())
+    // libm, as everywhere in the simulator: the same draw natively and in wasm.
+    base.scaled(libm::exp(uniform(rng, libm::log(lo), libm::log(hi))))
 }
 
 /// The two zero-shot vehicles (Fusorosa, Microlino).
