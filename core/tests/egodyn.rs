@@ -1153,3 +1153,41 @@ fn an_imagination_encoder_starts_as_the_identifier_and_trains_alone() {
         .unwrap();
     assert_eq!(values(&reloaded.psi), values(&imagined.psi));
 }
+
+#[test]
+fn collection_noise_scaled_to_zero_is_the_expert_alone() {
+    use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario};
+    use dynadreamer_core::sim::expert::Expert;
+    let seed = 4;
+    let logged = |noise: f64| {
+        let exploration = Exploration::default().scaled(noise);
+        collect(
+            &VehicleChoice::TrainPool,
+            1,
+            seed,
+            exploration,
+            None,
+            1,
+            |_| {},
+        )
+        .unwrap()
+    };
+    let (quiet, noisy) = (logged(0.0), logged(1.0));
+    // Episode 0 is urban; the expert alone replays the quiet file action for action.
+    let mut env = DrivingEnv::new(EnvConfig::new(Scenario::Urban)).unwrap();
+    env.reset(seed, &ResetOptions::default()).unwrap();
+    let mut expert = Expert::new();
+    let steps = quiet.actions.len() - 1;
+    for (t, logged) in quiet.actions[..steps].iter().enumerate() {
+        let a = expert.act(&mut env);
+        let action = [a.acc(), a.steer()];
+        assert_eq!(*logged, action.map(|x| x as f32), "step {t}");
+        env.step(action).unwrap();
+    }
+    let differs = quiet
+        .actions
+        .iter()
+        .zip(&noisy.actions)
+        .any(|(a, b)| a != b);
+    assert!(differs, "the default noise moves the actions");
+}

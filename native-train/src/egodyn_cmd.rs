@@ -92,7 +92,8 @@ const ZERO_SHOT_SEED_OFFSET: u64 = 2_000_000;
 /// `egodyn collect`: `episodes` training episodes and a quarter as many of each evaluation set,
 /// with the BEV frames at `bev` pixels if given (the world model's offline data); driven by the
 /// expert with exploratory noise, or by the trained agent of the run folder `agent`. The
-/// training file's vehicles come from `pool` (`train-pool` or `scaled-pool`).
+/// training file's vehicles come from `pool` (`train-pool` or `scaled-pool`); the expert's
+/// exploration noise is the default × `noise` (0: the expert alone).
 pub fn collect_cmd(
     episodes: usize,
     out: &Path,
@@ -100,10 +101,17 @@ pub fn collect_cmd(
     bev: Option<usize>,
     agent: Option<&Path>,
     pool: &str,
+    noise: f64,
 ) -> Result<CollectReport> {
     let start = Instant::now();
     if agent.is_some() && bev.is_some() {
         bail!("egodyn collect: --bev records the expert's driving; drop it with --agent");
+    }
+    if !(noise.is_finite() && noise >= 0.0) {
+        bail!("egodyn collect: --noise {noise}: expected a finite factor ≥ 0");
+    }
+    if agent.is_some() && noise != 1.0 {
+        bail!("egodyn collect: --noise scales the expert's exploration; the agent samples its own");
     }
     let Some(pool) = VehicleChoice::pool(pool) else {
         bail!("egodyn collect: --pool `{pool}`: expected train-pool or scaled-pool");
@@ -145,7 +153,7 @@ pub fn collect_cmd(
                 &vehicle,
                 n,
                 s,
-                Exploration::default(),
+                Exploration::default().scaled(noise),
                 bev,
                 threads,
                 on_episode,

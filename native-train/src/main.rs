@@ -173,6 +173,10 @@ enum EgodynCommand {
         /// chassis pool). The evaluation files always hold the training pool and the zero-shot pair.
         #[arg(long, default_value = "train-pool")]
         pool: String,
+        /// The expert's exploration noise × this factor, in every file (0: the expert alone, as
+        /// the demo's Driver picker drives).
+        #[arg(long, default_value_t = 1.0)]
+        noise: f64,
     },
     /// Train the module; writes weights.safetensors, metrics.jsonl and run.json into DIR.
     Train {
@@ -712,6 +716,7 @@ fn egodyn(what: EgodynCommand) -> Result<()> {
             bev,
             agent,
             pool,
+            noise,
         } => {
             let report = egodyn_cmd::collect_cmd(
                 episodes,
@@ -720,6 +725,7 @@ fn egodyn(what: EgodynCommand) -> Result<()> {
                 bev,
                 agent.as_deref().map(Path::new),
                 &pool,
+                noise,
             )?;
             for (path, episodes, steps) in &report.files {
                 println!("{path}: {episodes} episodes, {steps} steps");

@@ -52,7 +52,7 @@ fn train_offline_runs_on_logged_bev_episodes_with_psi_from_an_egodyn_run() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let data = dir.join("d.safetensors");
-    egodyn_cmd::collect_cmd(4, &data, 9, Some(64), None, "train-pool").unwrap();
+    egodyn_cmd::collect_cmd(4, &data, 9, Some(64), None, "train-pool", 1.0).unwrap();
     let ego = dir.join("ego");
     egodyn_cmd::train_cmd(
         std::slice::from_ref(&data),
@@ -98,7 +98,7 @@ fn train_offline_runs_on_logged_bev_episodes_with_psi_from_an_egodyn_run() {
     }
     // Data without frames is refused with the command that makes them.
     let bare = dir.join("bare.safetensors");
-    egodyn_cmd::collect_cmd(2, &bare, 1, None, None, "train-pool").unwrap();
+    egodyn_cmd::collect_cmd(2, &bare, 1, None, None, "train-pool", 1.0).unwrap();
     let err = wm_cmd::train_offline(&bare, WmVariant::Storm, "smoke", 1, None, &dir.join("y"), 0)
         .unwrap_err();
     assert!(err.to_string().contains("--bev 64"), "{err}");

@@ -19,7 +19,7 @@ fn scratch(name: &str) -> PathBuf {
 fn collect_train_eval_writes_what_the_issue_names() {
     let dir = scratch("e2e");
     let data = dir.join("d.safetensors");
-    let report = egodyn_cmd::collect_cmd(8, &data, 5, Some(64), None, "train-pool").unwrap();
+    let report = egodyn_cmd::collect_cmd(8, &data, 5, Some(64), None, "train-pool", 1.0).unwrap();
     assert_eq!(report.files.len(), 3);
     let (eval, zero) = egodyn_cmd::eval_paths(&data);
     assert!(data.exists() && eval.exists() && zero.exists());
@@ -120,7 +120,7 @@ fn collect_train_eval_writes_what_the_issue_names() {
 fn the_scaled_pool_fills_the_training_file_only() {
     let dir = scratch("scaled");
     let data = dir.join("s.safetensors");
-    egodyn_cmd::collect_cmd(3, &data, 2, None, None, "scaled-pool").unwrap();
+    egodyn_cmd::collect_cmd(3, &data, 2, None, None, "scaled-pool", 1.0).unwrap();
     let names = |path: &std::path::Path| -> Vec<String> {
         let d = egodyn_cmd::load_data(path).unwrap();
         d.episodes.into_iter().map(|e| e.vehicle).collect()
@@ -142,8 +142,13 @@ fn bad_inputs_are_clear_errors() {
         .unwrap_err()
         .contains("full, no-ode or single-step"));
     let pool = dir.join("pool.safetensors");
-    let err = egodyn_cmd::collect_cmd(1, &pool, 0, None, None, "Microlino").unwrap_err();
+    let err = egodyn_cmd::collect_cmd(1, &pool, 0, None, None, "Microlino", 1.0).unwrap_err();
     assert!(format!("{err:#}").contains("--pool `Microlino`"), "{err:#}");
+    for noise in [-0.5, f64::NAN] {
+        let err =
+            egodyn_cmd::collect_cmd(1, &pool, 0, None, None, "train-pool", noise).unwrap_err();
+        assert!(format!("{err:#}").contains("--noise"), "{err:#}");
+    }
     assert!(!pool.exists());
     let missing = egodyn_cmd::load_data(&dir.join("nope.safetensors")).unwrap_err();
     assert!(format!("{missing:#}").contains("nope.safetensors"));

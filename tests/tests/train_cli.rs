@@ -326,7 +326,7 @@ fn a_pretrained_ego_dynamics_module_is_used_frozen() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let data = dir.join("ego.safetensors");
-    dynadreamer_train::egodyn_cmd::collect_cmd(4, &data, 3, None, None, "train-pool").unwrap();
+    dynadreamer_train::egodyn_cmd::collect_cmd(4, &data, 3, None, None, "train-pool", 1.0).unwrap();
     let ego_dir = dir.join("egodyn");
     let info = dynadreamer_train::egodyn_cmd::train_cmd(
         std::slice::from_ref(&data),
@@ -381,6 +381,7 @@ fn a_pretrained_ego_dynamics_module_is_used_frozen() {
         None,
         Some(&run),
         "train-pool",
+        1.0,
     )
     .unwrap();
     let counts: Vec<usize> = report.files.iter().map(|f| f.1).collect();
@@ -396,7 +397,7 @@ fn a_pretrained_ego_dynamics_module_is_used_frozen() {
     let zero = read(&zero_path);
     assert!(["Fusorosa", "Microlino"].contains(&zero.episodes[0].vehicle.as_str()));
     let again = dir.join("again.safetensors");
-    dynadreamer_train::egodyn_cmd::collect_cmd(3, &again, 7, None, Some(&run), "train-pool")
+    dynadreamer_train::egodyn_cmd::collect_cmd(3, &again, 7, None, Some(&run), "train-pool", 1.0)
         .unwrap();
     assert_eq!(
         read(&again),
@@ -432,6 +433,7 @@ fn a_pretrained_ego_dynamics_module_is_used_frozen() {
         Some(64),
         Some(&run),
         "train-pool",
+        1.0,
     )
     .unwrap_err()
     .to_string();

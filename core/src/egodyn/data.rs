@@ -57,6 +57,17 @@ pub struct Exploration {
     pub correlation_time: f64,
 }
 
+impl Exploration {
+    /// The same noise with both standard deviations × `factor` (0: the expert alone).
+    pub fn scaled(self, factor: f64) -> Self {
+        Self {
+            steer_std: self.steer_std * factor,
+            throttle_std: self.throttle_std * factor,
+            ..self
+        }
+    }
+}
+
 impl Default for Exploration {
     fn default() -> Self {
         Self {
