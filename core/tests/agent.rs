@@ -210,3 +210,241 @@ fn slow_critic_starts_equal_and_follows_by_the_ema_rate() {
     };
     assert!(agent.update(&bad).is_err());
 }
+
+#[test]
+fn continuation_weights_are_the_running_product_of_gamma_and_c_hat() {
+    use dynadreamer_core::agent::continuation_weights;
+    // Two rollouts, ĉ = (0.5, 0.8, 1) and (1, 0, 1), γ = 0.9: w = 1, γ·ĉ_0, γ²·ĉ_0·ĉ_1.
+    let continues = vec![vec![0.5, 1.0], vec![0.8, 0.0], vec![1.0, 1.0]];
+    let w = continuation_weights(&continues, 0.9);
+    let expected = [1.0, 1.0, 0.45, 0.9, 0.324, 0.0];
+    assert_eq!(w.len(), expected.len());
+    for (a, b) in w.iter().zip(expected) {
+        assert!(close(*a, b, 1e-6), "{w:?}");
+    }
+    assert!(continuation_weights(&[], 0.9).is_empty());
+}
+
+/// With hard 0/1 continuations and γ = 1 the running product is the alive mask, so both
+/// weightings give the same update to the last bit; with a soft ĉ they differ.
+#[test]
+fn continuation_weighting_equals_the_alive_mask_on_hard_terminations() {
+    use dynadreamer_core::agent::ImaginationWeights;
+    let dev = Device::Cpu;
+    let (batch, horizon, inputs) = (6, 3, 4);
+    let features: Vec<Tensor> = (0..=horizon)
+        .map(|t| normal((batch, inputs), 20 + t as u64))
+        .collect();
+    let samples: Vec<Tensor> = (0..horizon)
+        .map(|t| normal((batch, 2), 40 + t as u64))
+        .collect();
+    let rewards: Vec<Tensor> = (0..horizon)
+        .map(|t| Tensor::from_vec(vec![1.0 + t as f32; batch], batch, &dev).unwrap())
+        .collect();
+    // Rollout b terminates after step b % 3 for b < 3 and never for b ≥ 3.
+    let hard: Vec<Vec<f32>> = (0..horizon)
+        .map(|t| {
+            (0..batch)
+                .map(|b| if b < 3 && t == b { 0.0 } else { 1.0 })
+                .collect()
+        })
+        .collect();
+    let alive: Vec<Vec<f32>> = (0..horizon)
+        .map(|t| {
+            (0..batch)
+                .map(|b| if b < 3 && t > b { 0.0 } else { 1.0 })
+                .collect()
+        })
+        .collect();
+    let tensors = |v: &[Vec<f32>]| -> Vec<Tensor> {
+        v.iter()
+            .map(|r| Tensor::from_vec(r.clone(), batch, &dev).unwrap())
+            .collect()
+    };
+    let rollout = |continues: &[Vec<f32>]| Rollout {
+        features: features.clone(),
+        samples: samples.clone(),
+        rewards: rewards.clone(),
+        continues: tensors(continues),
+        alive: tensors(&alive),
+    };
+    let run = |weights: ImaginationWeights, continues: &[Vec<f32>]| {
+        let config = AgentConfig {
+            gamma: 1.0,
+            imagination_weights: weights,
+            ..AgentConfig::smoke()
+        };
+        let mut agent = Agent::new(Params::seeded(3, &dev), config, inputs).unwrap();
+        let l = agent.update(&rollout(continues)).unwrap();
+        (l.actor, l.critic, l.entropy)
+    };
+    let by_alive = run(ImaginationWeights::Alive, &hard);
+    assert_eq!(run(ImaginationWeights::Continuation, &hard), by_alive);
+    let soft: Vec<Vec<f32>> = hard
+        .iter()
+        .map(|r| {
+            r.iter()
+                .map(|c| if *c == 0.0 { 0.3 } else { 0.9 })
+                .collect()
+        })
+        .collect();
+    assert_ne!(
+        run(ImaginationWeights::Continuation, &soft),
+        run(ImaginationWeights::Alive, &soft)
+    );
+}
+
+mod perfect_model {
+    use super::*;
+    use dynadreamer_core::agent::actor::clip_action;
+    use dynadreamer_core::agent::perfect::{
+        privileged_features, route_curvature, PerfectModel, PerfectModelConfig, FEATURES,
+    };
+    use dynadreamer_core::sim::env::{DrivingEnv, ResetOptions};
+
+    fn smoke() -> PerfectModel {
+        PerfectModel::new(PerfectModelConfig::smoke(), AgentConfig::smoke()).unwrap()
+    }
+
+    /// A rollout on the simulator is the simulator: replaying its clipped samples from the
+    /// same snapshots gives its rewards and terminations exactly, and after a termination a
+    /// row keeps its features and has zero reward, continuation and weight.
+    #[test]
+    fn rollouts_replay_the_simulator_exactly() {
+        let mut model = smoke();
+        while model.replay().len() < 200 {
+            model.advance().unwrap();
+        }
+        let starts: Vec<_> = model.replay().iter().step_by(7).take(24).cloned().collect();
+        let rollout = model.imagine(&starts).unwrap();
+        let h = rollout.samples.len();
+        assert_eq!(rollout.features.len(), h + 1);
+        let mut env = DrivingEnv::new(model.env_config().clone()).unwrap();
+        let mut terminated = 0;
+        for (b, start) in starts.iter().enumerate() {
+            env.restore(start.clone());
+            let mut done = false;
+            for t in 0..h {
+                let row = |v: &Tensor| v.to_vec1::<f32>().unwrap()[b];
+                let features = rollout.features[t].to_vec2::<f32>().unwrap()[b].clone();
+                if done {
+                    assert_eq!(row(&rollout.alive[t]), 0.0);
+                    assert_eq!(row(&rollout.rewards[t]), 0.0);
+                    assert_eq!(row(&rollout.continues[t]), 0.0);
+                    continue;
+                }
+                assert_eq!(row(&rollout.alive[t]), 1.0);
+                assert_eq!(features, privileged_features(&env).unwrap().to_vec());
+                let a = clip_action(&rollout.samples[t])
+                    .unwrap()
+                    .to_vec2::<f32>()
+                    .unwrap()[b]
+                    .clone();
+                let step = env.step([a[0] as f64, a[1] as f64]).unwrap();
+                assert_eq!(
+                    row(&rollout.rewards[t]),
+                    step.reward as f32,
+                    "row {b}, step {t}"
+                );
+                assert_eq!(
+                    row(&rollout.continues[t]),
+                    if step.terminated { 0.0 } else { 1.0 }
+                );
+                if step.terminated {
+                    done = true;
+                    terminated += 1;
+                    let frozen = privileged_features(&env).unwrap().to_vec();
+                    for later in &rollout.features[t + 1..] {
+                        assert_eq!(later.to_vec2::<f32>().unwrap()[b], frozen);
+                    }
+                }
+            }
+        }
+        // The untrained actor's wide steering leaves the lane within a few rollouts.
+        assert!(terminated > 0, "no rollout terminated");
+    }
+
+    #[test]
+    fn features_read_the_route_and_the_chassis() {
+        let model = smoke();
+        let mut env = DrivingEnv::new(model.env_config().clone()).unwrap();
+        env.reset(3, &ResetOptions::default()).unwrap();
+        let f = privileged_features(&env).unwrap();
+        assert_eq!(f.len(), FEATURES);
+        // At the spawn the ego sits on the route, heading along it, at 0.8 × its speed cap.
+        assert!(f[0].abs() < 1e-3 && f[1].abs() < 1e-3, "{f:?}");
+        assert!(f[2] > 0.3 && f[2] <= 0.81, "{f:?}");
+        let world = env.world().unwrap();
+        for (k, d) in [10.0, 20.0, 30.0].into_iter().enumerate() {
+            assert_eq!(f[4 + k], (10.0 * route_curvature(world, 0, d)) as f32);
+        }
+        // Past the route's end the curvature reads 0.
+        let last = world.route.waypoints.len();
+        assert_eq!(route_curvature(world, last, 10.0), 0.0);
+    }
+
+    #[test]
+    fn same_seed_same_updates() {
+        let losses = || {
+            let mut model = smoke();
+            (0..5)
+                .map(|_| {
+                    let l = model.advance().unwrap().unwrap();
+                    (l.losses.actor, l.losses.critic, l.recent_return)
+                })
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(losses(), losses());
+    }
+
+    /// The smoke-sized diagnostic: the return of the training episodes rises.
+    #[test]
+    fn smoke_training_raises_the_return() {
+        let mut model = smoke();
+        let mut first = None;
+        let mut last = None;
+        while let Some(log) = model.advance().unwrap() {
+            if first.is_none() && log.episodes >= 20 {
+                first = Some((log.recent_return, log.recent_length));
+            }
+            last = Some((log.recent_return, log.recent_length));
+        }
+        let (first, last) = (first.unwrap(), last.unwrap());
+        eprintln!("perfect-model smoke: recent return / length {first:?} → {last:?}");
+        assert!(last.0 > 1.5 * first.0, "{first:?} → {last:?}");
+    }
+}
+
+/// The ridge probe of `diag probe`: it recovers a linear map exactly when the penalty is tiny,
+/// shrinks towards the mean when it is large, and names ragged input.
+#[test]
+fn ridge_probe_recovers_a_linear_map_and_shrinks_with_its_penalty() {
+    use dynadreamer_core::metrics::RidgeProbe;
+    let (n, d) = (200, 3);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let x: Vec<f32> = (0..n * d)
+        .map(|_| standard_normal(&mut rng) as f32 * 2.0 + 1.0)
+        .collect();
+    // y0 = 1 + 2·x0 − x2, y1 = −3·x1.
+    let y: Vec<f32> = (0..n)
+        .flat_map(|i| {
+            let r = &x[i * d..(i + 1) * d];
+            [1.0 + 2.0 * r[0] - r[2], -3.0 * r[1]]
+        })
+        .collect();
+    let probe = RidgeProbe::fit(&x, &y, d, 2, 1e-9).unwrap();
+    for (a, b) in probe.rmse(&x, &y).iter().zip([0.0, 0.0]) {
+        assert!((a - b).abs() < 1e-4, "{a}");
+    }
+    let p = probe.predict(&[1.0, 2.0, 3.0]);
+    assert!(
+        (p[0] - 0.0).abs() < 1e-4 && (p[1] + 6.0).abs() < 1e-4,
+        "{p:?}"
+    );
+    // A huge penalty leaves the training mean.
+    let flat = RidgeProbe::fit(&x, &y, d, 2, 1e9).unwrap();
+    let mean0 = (0..n).map(|i| y[i * 2] as f64).sum::<f64>() / n as f64;
+    assert!((flat.predict(&[5.0, 5.0, 5.0])[0] - mean0).abs() < 1e-3);
+    let err = RidgeProbe::fit(&x[..5], &y, d, 2, 1.0).unwrap_err();
+    assert!(err.contains("ridge probe"), "{err}");
+}

@@ -2,6 +2,7 @@
 //! machine-readable result, so integration tests call the same code the binary runs.
 
 pub mod demo_cmd;
+pub mod diag_cmd;
 pub mod egodyn_cmd;
 pub mod eval_cmd;
 pub mod export_cmd;

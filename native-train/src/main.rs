@@ -2,6 +2,7 @@
 
 use anyhow::{bail, Result};
 use clap::{Parser, Subcommand};
+use dynadreamer_train::diag_cmd;
 use dynadreamer_train::fleet_cmd::{self, VehicleSource};
 use dynadreamer_train::world_cmd;
 
@@ -135,6 +136,11 @@ enum Command {
         #[command(subcommand)]
         what: WmCommand,
     },
+    /// Diagnostics that isolate one part of the agent's pipeline.
+    Diag {
+        #[command(subcommand)]
+        what: DiagCommand,
+    },
     /// The ego-dynamics encoder-decoder: collect data, train, evaluate.
     Egodyn {
         #[command(subcommand)]
@@ -147,6 +153,50 @@ enum Command {
         scenario: String,
         #[arg(long)]
         png: String,
+    },
+}
+
+#[derive(Subcommand)]
+enum DiagCommand {
+    /// The unchanged actor-critic update trained on rollouts of the simulator itself, on
+    /// privileged low-dimensional state: can it learn to drive with a perfect model?
+    PerfectModel {
+        /// paper | cpu | smoke
+        #[arg(long, default_value = "cpu")]
+        preset: String,
+        /// Override a config key, `perfect.starts=512` or `agent.entropy=1e-3` (repeatable).
+        #[arg(long = "set")]
+        sets: Vec<String>,
+        /// Folder for config.json, metrics.jsonl, result.json and the actor-critic's weights.
+        #[arg(long)]
+        out: Option<std::path::PathBuf>,
+    },
+    /// Ridge probes from the world model's [z, h] and from z to lateral deviation, heading
+    /// error and speed, on held-out episodes driven by the expert through exported networks.
+    Probe {
+        /// An export folder (`dynadreamer export`), e.g. www/weights.
+        #[arg(long)]
+        weights: std::path::PathBuf,
+        #[arg(long, default_value_t = 40)]
+        episodes: usize,
+        /// i.i.d. steering noise added to the expert.
+        #[arg(long, default_value_t = 0.1)]
+        steer_sigma: f64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The expert with i.i.d. steering noise: its out-of-lane rate per σ.
+    Noise {
+        /// urban | highway
+        #[arg(long, default_value = "urban")]
+        scenario: String,
+        /// Steering noise standard deviations, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "0,0.05,0.1,0.3")]
+        sigma: Vec<f64>,
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -634,6 +684,84 @@ fn main() -> Result<()> {
             }
         }
         Command::Egodyn { what } => egodyn(what)?,
+        Command::Diag {
+            what: DiagCommand::PerfectModel { preset, sets, out },
+        } => {
+            let r = diag_cmd::perfect_model_cmd(&preset, &sets, out.as_deref())?;
+            let last = &r.evaluations.last().expect("at least one evaluation").2;
+            println!(
+                "perfect model ({} updates, {:.0} s): greedy actor drove {:.2} of {} episodes (arrival {:.2}, out of lane {:.2}, collision {:.2}), return {:.1}; expert drove {:.2}, return {:.1}",
+                r.evaluations.last().map_or(0, |e| e.0),
+                r.seconds,
+                last.drove,
+                last.episodes,
+                last.arrival,
+                last.out_of_lane,
+                last.collision,
+                last.mean_return,
+                r.expert.drove,
+                r.expert.mean_return
+            );
+        }
+        Command::Diag {
+            what:
+                DiagCommand::Probe {
+                    weights,
+                    episodes,
+                    steer_sigma,
+                    json,
+                },
+        } => {
+            let r = diag_cmd::probe_cmd(&weights, episodes, steer_sigma)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{}: {} training and {} held-out frames of {} episodes",
+                    r.weights, r.train_frames, r.test_frames, r.episodes
+                );
+                println!("| inputs | target | probe RMSE | mean's RMSE | λ |");
+                println!("|---|---|---|---|---|");
+                for row in &r.rows {
+                    println!(
+                        "| {} | {} | {:.3} | {:.3} | {} |",
+                        row.inputs, row.target, row.rmse, row.mean_rmse, row.lambda
+                    );
+                }
+            }
+        }
+        Command::Diag {
+            what:
+                DiagCommand::Noise {
+                    scenario,
+                    sigma,
+                    episodes,
+                    json,
+                },
+        } => {
+            let scenario = dynadreamer_core::sim::env::Scenario::parse(&scenario)?;
+            let rows = diag_cmd::noise_cmd(scenario, &sigma, episodes)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                println!("| steer σ | traffic | drove | arrival | out of lane | collision | timeout | length |");
+                println!("|---|---|---|---|---|---|---|---|");
+                for r in &rows {
+                    let o = &r.outcomes;
+                    println!(
+                        "| {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.0} |",
+                        r.steer_sigma,
+                        r.traffic_vehicles,
+                        o.drove,
+                        o.arrival,
+                        o.out_of_lane,
+                        o.collision,
+                        o.timeout,
+                        o.mean_length
+                    );
+                }
+            }
+        }
         Command::Wm {
             what:
                 WmCommand::TrainOffline {

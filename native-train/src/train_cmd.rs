@@ -62,6 +62,11 @@ pub struct RunConfig {
     /// actor and critic see that many times the imagined steps per world-model update.
     #[serde(default = "one")]
     pub imagination_repeats: usize,
+    /// At least this many imagination starts per update: beyond the batch's own windows,
+    /// K_ctx-step windows drawn uniformly from every replay step whose posterior sample a
+    /// world-model batch has seen ([`LatentCache`]). 0: the batch's windows only.
+    #[serde(default)]
+    pub imagination_starts: usize,
     /// Updates between metric lines.
     pub log_every: usize,
     /// Env steps between checkpoints (written at the next episode boundary).
@@ -113,6 +118,7 @@ impl TrainConfig {
                 imagination_context: 4,
                 imagination_horizon: 4,
                 imagination_repeats: 1,
+                imagination_starts: 0,
                 log_every: 1,
                 checkpoint_every: 64,
                 pretrained_egodyn: String::new(),
@@ -128,6 +134,7 @@ impl TrainConfig {
                 imagination_context: 8,
                 imagination_horizon: 16,
                 imagination_repeats: 1,
+                imagination_starts: 0,
                 log_every: 10,
                 checkpoint_every: 2_000,
                 pretrained_egodyn: String::new(),
@@ -445,6 +452,8 @@ pub fn train(
         inputs,
     )?;
     let mut replay = Dataset::with_frames(image);
+    // Not checkpointed: after a resume it refills from the next world-model batches.
+    let mut latent_cache = LatentCache::default();
     let mut ego: Option<Trainer> = None;
     let mut rng = ChaCha8Rng::seed_from_u64(rc.seed ^ 0x7a11);
     let mut wm_rng = ChaCha8Rng::seed_from_u64(rc.seed ^ 0x3a7);
@@ -566,7 +575,9 @@ pub fn train(
                 &info.vehicle,
                 scenario.name(),
             );
+            let steps_before = replay.len();
             replay.trim(rc.replay_capacity);
+            latent_cache.drop_front(steps_before - replay.len());
             writeln!(
                 log,
                 "{}",
@@ -642,32 +653,56 @@ pub fn train(
             let k_ctx = rc.imagination_context;
             let t_len = config.wm.seq_len;
             let has_successor = batch.transition_mask.to_vec2::<f32>()?;
-            // (offset, row) of each start, offset-major.
-            let chosen: Vec<(usize, usize)> = (0..=t_len - k_ctx)
+            latent_cache.store(&starts, &l.latents, batch.psi.as_ref(), &batch.frame_mask)?;
+            // The first replay step of each start's context window, the batch's first.
+            let mut chosen: Vec<usize> = (0..=t_len - k_ctx)
                 .flat_map(|o| (0..starts.len()).map(move |b| (o, b)))
                 .filter(|&(o, b)| has_successor[b][o + k_ctx - 1] > 0.5)
+                .map(|(o, b)| starts[b] + o)
+                .collect();
+            if chosen.len() < rc.imagination_starts {
+                let pool = latent_cache.windows(&replay, k_ctx, batch.psi.is_some());
+                if !pool.is_empty() {
+                    use rand::Rng;
+                    let extra = rc.imagination_starts - chosen.len();
+                    chosen.extend((0..extra).map(|_| pool[rng.random_range(0..pool.len())]));
+                }
+            }
+            let chosen: Vec<usize> = chosen
+                .into_iter()
                 .flat_map(|start| std::iter::repeat_n(start, rc.imagination_repeats))
                 .collect();
-            let windows = |x: &Tensor| -> Result<Tensor> {
-                let parts: Vec<Tensor> = chosen
+            let imagination_starts = chosen.len();
+            let imagination_episodes = {
+                let mut eps: Vec<usize> = chosen.iter().map(|&i| replay.episode(i).start).collect();
+                eps.sort_unstable();
+                eps.dedup();
+                eps.len()
+            };
+            let windows = |what: CacheField| latent_cache.gather(&chosen, k_ctx, what, &device);
+            let actions_of = || -> Result<Tensor> {
+                let flat: Vec<f32> = chosen
                     .iter()
-                    .map(|&(o, b)| x.narrow(0, b, 1)?.narrow(1, o, k_ctx))
-                    .collect::<candle_core::Result<_>>()?;
-                Ok(Tensor::cat(&parts, 0)?)
+                    .flat_map(|&i| replay.actions[i..i + k_ctx].iter().flatten().copied())
+                    .collect();
+                Ok(Tensor::from_vec(flat, (chosen.len(), k_ctx, 2), &device)?)
             };
             let rollout = if chosen.is_empty() {
                 None
             } else {
-                let latents = windows(&l.latents)?;
-                let actions = windows(&batch.actions)?;
-                let psi = batch.psi.as_ref().map(&windows).transpose()?;
+                let latents = windows(CacheField::Latent)?;
+                let actions = actions_of()?;
+                let psi = match batch.psi {
+                    Some(_) => Some(windows(CacheField::Psi)?),
+                    None => None,
+                };
                 Some(match (&ego, uses_psi(config.wm.variant)) {
                     (Some(trainer), true) => {
                         let e = &trainer.model;
                         let k = e.config.window;
                         let (mut ws, mut wa) = (Vec::new(), Vec::new());
-                        for &(o, b) in &chosen {
-                            replay.window_into(starts[b] + o + k_ctx - 1, k, &mut ws, &mut wa);
+                        for &first in &chosen {
+                            replay.window_into(first + k_ctx - 1, k, &mut ws, &mut wa);
                         }
                         let n = chosen.len();
                         let mut ctx = e.imagination_start(
@@ -722,6 +757,7 @@ pub fn train(
                         },
                         "egodyn": ego_losses.map(|e| serde_json::json!({"total": e.total, "aux": e.aux, "param": e.param, "grad_norm": e.grad_norm})),
                         "agent": agent_losses,
+                        "imagination": {"starts": imagination_starts, "episodes": imagination_episodes},
                         "env_steps_per_sec": (step + 1) as f64 / (seconds_before + started.elapsed().as_secs_f64()),
                         "seconds": {"env": seconds_env, "wm": seconds_wm, "agent": seconds_agent},
                     })
@@ -779,4 +815,117 @@ pub fn train(
         seconds_agent,
         mean_return_last_10: tail.iter().sum::<f64>() / tail.len().max(1) as f64,
     })
+}
+
+/// Which per-step quantity [`LatentCache::gather`] stacks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum CacheField {
+    /// The posterior sample z.
+    Latent,
+    /// ψ as the world model read it.
+    Psi,
+}
+
+/// The posterior sample z (and ψ) of every replay step as the latest world-model batch that
+/// held the step saw it, indexed by replay step: imagination starts beyond the batch's own
+/// windows without a second pass through the encoder. A step's entry is as old as the last
+/// batch that held it (DreamerV3 keeps replay latents the same way).
+#[derive(Default)]
+struct LatentCache {
+    z: Vec<Option<Box<[f32]>>>,
+    psi: Vec<Option<Box<[f32]>>>,
+}
+
+impl LatentCache {
+    /// Keeps z (and ψ) of each real (unpadded) step of a batch: `latents` (B, T, |z|),
+    /// `psi` (B, T, |ψ|), `frame_mask` (B, T), sequence b starting at replay step `starts[b]`.
+    fn store(
+        &mut self,
+        starts: &[usize],
+        latents: &Tensor,
+        psi: Option<&Tensor>,
+        frame_mask: &Tensor,
+    ) -> Result<()> {
+        let (b, t, _) = latents.dims3()?;
+        let z = latents
+            .to_dtype(candle_core::DType::F32)?
+            .to_vec3::<f32>()?;
+        let psi = psi.map(|p| p.to_vec3::<f32>()).transpose()?;
+        let mask = frame_mask.to_vec2::<f32>()?;
+        for row in 0..b {
+            for step in 0..t {
+                if mask[row][step] < 0.5 {
+                    continue;
+                }
+                let i = starts[row] + step;
+                if self.z.len() <= i {
+                    self.z.resize(i + 1, None);
+                    self.psi.resize(i + 1, None);
+                }
+                self.z[i] = Some(z[row][step].clone().into_boxed_slice());
+                if let Some(p) = &psi {
+                    self.psi[i] = Some(p[row][step].clone().into_boxed_slice());
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The replay dropped its first `steps` steps.
+    fn drop_front(&mut self, steps: usize) {
+        let steps = steps.min(self.z.len());
+        self.z.drain(..steps);
+        self.psi.drain(..steps);
+    }
+
+    /// First steps of every `k_ctx`-step window inside one closed episode whose steps are all
+    /// cached (with ψ when `with_psi`) and whose last step has a successor.
+    fn windows(&self, replay: &Dataset, k_ctx: usize, with_psi: bool) -> Vec<usize> {
+        let cached = |i: usize| {
+            self.z.get(i).is_some_and(Option::is_some)
+                && (!with_psi || self.psi.get(i).is_some_and(Option::is_some))
+        };
+        let mut out = Vec::new();
+        for e in &replay.episodes {
+            // Windows end at e.start + e.len − 2 at the latest: that step has a successor.
+            let mut run = 0;
+            for i in e.start..(e.start + e.len).saturating_sub(1) {
+                run = if cached(i) { run + 1 } else { 0 };
+                if run >= k_ctx {
+                    out.push(i + 1 - k_ctx);
+                }
+            }
+        }
+        out
+    }
+
+    /// (N, k_ctx, ·) of the windows starting at `firsts`; every step must be cached.
+    fn gather(
+        &self,
+        firsts: &[usize],
+        k_ctx: usize,
+        field: CacheField,
+        device: &Device,
+    ) -> Result<Tensor> {
+        let source = match field {
+            CacheField::Latent => &self.z,
+            CacheField::Psi => &self.psi,
+        };
+        let mut flat = Vec::new();
+        let mut width = 0;
+        for &first in firsts {
+            for i in first..first + k_ctx {
+                let Some(Some(v)) = source.get(i) else {
+                    bail!("latent cache: replay step {i} of an imagination start is not cached");
+                };
+                width = v.len();
+                flat.extend_from_slice(v);
+            }
+        }
+        Ok(Tensor::from_vec(
+            flat,
+            (firsts.len(), k_ctx, width),
+            device,
+        )?)
+    }
 }

@@ -498,3 +498,56 @@ fn a_pretrained_ego_dynamics_module_is_used_frozen() {
     assert!(err.contains("nothing"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `run.imagination_starts` tops the batch's own windows up with windows of cached posterior
+/// samples from the whole replay, and DreamerV3's continuation weights train on them.
+#[test]
+fn extra_imagination_starts_come_from_across_the_replay() {
+    let dir = std::env::temp_dir().join(format!("dd-starts-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let base = TrainConfig::preset("smoke").unwrap();
+    let config = base
+        .with_overrides(&[
+            "run.imagination_starts=48".into(),
+            "agent.imagination_weights=\"continuation\"".into(),
+        ])
+        .unwrap();
+    train(&config, &dir, false, |_, _| {}).unwrap();
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .filter(|l: &serde_json::Value| l.get("updates").is_some())
+        .collect();
+    assert!(!lines.is_empty());
+    let batch_windows = config.wm.batch * (config.wm.seq_len - config.run.imagination_context + 1);
+    assert!(
+        batch_windows < 48,
+        "the smoke batch alone has {batch_windows} windows"
+    );
+    let mut most_episodes = 0;
+    for l in &lines {
+        let starts = l["imagination"]["starts"].as_u64().unwrap();
+        assert_eq!(starts, 48, "{l}");
+        assert!(l["agent"]["critic"].as_f64().unwrap().is_finite(), "{l}");
+        most_episodes = most_episodes.max(l["imagination"]["episodes"].as_u64().unwrap());
+    }
+    // The batch holds `wm.batch` sequences; the cache reaches episodes beyond them.
+    assert!(
+        most_episodes > config.wm.batch as u64,
+        "at most {most_episodes} episodes"
+    );
+    // Without the option the starts are the batch's windows only.
+    let _ = std::fs::remove_dir_all(&dir);
+    train(&base, &dir, false, |_, _| {}).unwrap();
+    let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    for l in text
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+    {
+        if let Some(starts) = l["imagination"]["starts"].as_u64() {
+            assert!(starts as usize <= batch_windows, "{l}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

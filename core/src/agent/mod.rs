@@ -6,6 +6,7 @@
 
 pub mod actor;
 pub mod critic;
+pub mod perfect;
 pub mod pilot;
 pub mod returns;
 
@@ -42,6 +43,22 @@ pub struct AgentConfig {
     pub max_std: f64,
     pub bins: usize,
     pub actions: usize,
+    /// How each imagined step's actor and critic loss is weighted (configs written before the
+    /// option read as `alive`).
+    #[serde(default)]
+    pub imagination_weights: ImaginationWeights,
+}
+
+/// Weights of the imagined steps in the actor and critic losses.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ImaginationWeights {
+    /// ν_t: 1 until the continuation head first predicts ĉ < 0.5, then 0.
+    #[default]
+    Alive,
+    /// DreamerV3's w_0 = 1, w_t = w_{t−1}·γ·ĉ_{t−1}: a step after a likely termination
+    /// counts for as little as the termination is likely.
+    Continuation,
 }
 
 impl AgentConfig {
@@ -61,6 +78,7 @@ impl AgentConfig {
             max_std: 1.0,
             bins: 255,
             actions: 2,
+            imagination_weights: ImaginationWeights::Alive,
         }
     }
 
@@ -82,6 +100,21 @@ impl AgentConfig {
             ..Self::paper()
         }
     }
+}
+
+/// DreamerV3's loss weights of imagined steps, time-major and flattened: w_0 = 1 and
+/// w_t = w_{t−1}·γ·ĉ_{t−1} for each of the batch's rollouts (`continues[t][b]` is ĉ after a_t).
+pub fn continuation_weights(continues: &[Vec<f32>], gamma: f32) -> Vec<f32> {
+    let batch = continues.first().map_or(0, Vec::len);
+    let mut w = vec![1f32; batch];
+    let mut out = Vec::with_capacity(continues.len() * batch);
+    for step in continues {
+        out.extend_from_slice(&w);
+        for (w, c) in w.iter_mut().zip(step) {
+            *w *= gamma * c;
+        }
+    }
+    out
 }
 
 /// One batch of imagined rollouts as the agent learns from it; every tensor detached.
@@ -283,7 +316,14 @@ impl Agent {
             .collect();
         let device = all.device();
         let advantages = Tensor::from_vec(advantages, horizon * batch, device)?;
-        let weights = Tensor::cat(&rollout.alive, 0)?.detach();
+        let weights = match c.imagination_weights {
+            ImaginationWeights::Alive => Tensor::cat(&rollout.alive, 0)?.detach(),
+            ImaginationWeights::Continuation => Tensor::from_vec(
+                continuation_weights(&continues, gamma),
+                horizon * batch,
+                device,
+            )?,
+        };
         let weight_sum = weights.sum_all()?.to_scalar::<f32>()?.max(1e-6) as f64;
 
         let states = all.narrow(0, 0, horizon * batch)?;

@@ -1,0 +1,335 @@
+//! `dynadreamer diag`: diagnostics that isolate one part of the agent's pipeline.
+//! - `perfect-model`: the actor-critic on rollouts of the simulator itself
+//!   (`core::agent::perfect`), so a failure there is the actor-critic's, the reward's or the
+//!   action space's, not the world model's;
+//! - `noise`: the expert with i.i.d. steering noise, to see how much exploration the road
+//!   forgives.
+
+use std::io::Write;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{bail, Result};
+use dynadreamer_core::agent::perfect::{
+    drive_episodes, noisy_expert, DriveOutcomes, PerfectModel, PerfectModelConfig, EVAL_SEED,
+};
+use dynadreamer_core::agent::AgentConfig;
+use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario};
+use dynadreamer_core::sim::expert::Expert;
+use dynadreamer_core::util::standard_normal;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::train_cmd::with_overrides;
+
+/// The perfect-model diagnostic's whole config: its schedule and the actor-critic's settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PerfectRunConfig {
+    pub perfect: PerfectModelConfig,
+    pub agent: AgentConfig,
+}
+
+impl PerfectRunConfig {
+    pub fn preset(name: &str) -> Result<Self> {
+        Ok(match name {
+            "paper" => Self {
+                perfect: PerfectModelConfig::paper(),
+                agent: AgentConfig::paper(),
+            },
+            "cpu" => Self {
+                perfect: PerfectModelConfig::cpu(),
+                agent: AgentConfig::cpu(),
+            },
+            "smoke" => Self {
+                perfect: PerfectModelConfig::smoke(),
+                agent: AgentConfig::smoke(),
+            },
+            other => bail!("unknown preset `{other}`; choose paper, cpu or smoke"),
+        })
+    }
+}
+
+/// What `diag perfect-model` writes to `result.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct PerfectModelResult {
+    pub config: PerfectRunConfig,
+    /// The expert on the final evaluation's episodes.
+    pub expert: DriveOutcomes,
+    /// (updates, env steps, greedy outcomes) at each evaluation, the untrained actor first
+    /// and the final one (on `final_eval_episodes`) last.
+    pub evaluations: Vec<(usize, usize, DriveOutcomes)>,
+    pub seconds: f64,
+}
+
+/// Trains the actor-critic on the simulator, logging each update to `out/metrics.jsonl`
+/// (when `out` is given) and evaluating every `eval_every` updates and at the end.
+pub fn perfect_model_cmd(
+    preset: &str,
+    sets: &[String],
+    out: Option<&Path>,
+) -> Result<PerfectModelResult> {
+    let config: PerfectRunConfig = with_overrides(&PerfectRunConfig::preset(preset)?, sets)?;
+    let mut log = match out {
+        Some(dir) => {
+            std::fs::create_dir_all(dir)?;
+            std::fs::write(
+                dir.join("config.json"),
+                serde_json::to_string_pretty(&config)?,
+            )?;
+            Some(std::fs::File::create(dir.join("metrics.jsonl"))?)
+        }
+        None => None,
+    };
+    let t0 = Instant::now();
+    let mut model = PerfectModel::new(config.perfect.clone(), config.agent.clone())?;
+    let episodes = config.perfect.eval_episodes;
+    let final_episodes = config.perfect.final_eval_episodes;
+    let expert = model.evaluate_expert(final_episodes)?;
+    let mut evaluations = vec![(0, 0, model.evaluate(episodes)?)];
+    let report = |model: &PerfectModel, evaluations: &mut Vec<_>, episodes| -> Result<()> {
+        let outcome = model.evaluate(episodes)?;
+        eprintln!(
+            "perfect model: {} updates, {} env steps, {:.0} s: greedy drove {:.2} of {episodes} (arrival {:.2}, out of lane {:.2}), return {:.1}, length {:.1}",
+            model.updates,
+            model.env_steps,
+            t0.elapsed().as_secs_f64(),
+            outcome.drove,
+            outcome.arrival,
+            outcome.out_of_lane,
+            outcome.mean_return,
+            outcome.mean_length
+        );
+        evaluations.push((model.updates, model.env_steps, outcome));
+        Ok(())
+    };
+    while let Some(line) = model.advance()? {
+        if let Some(file) = log.as_mut() {
+            writeln!(file, "{}", serde_json::to_string(&line)?)?;
+        }
+        if line
+            .updates
+            .is_multiple_of(config.perfect.eval_every.max(1))
+        {
+            report(&model, &mut evaluations, episodes)?;
+        }
+    }
+    report(&model, &mut evaluations, final_episodes)?;
+    let result = PerfectModelResult {
+        config,
+        expert,
+        evaluations,
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    if let Some(dir) = out {
+        std::fs::write(
+            dir.join("result.json"),
+            serde_json::to_string_pretty(&result)?,
+        )?;
+        std::fs::write(
+            dir.join("actor-critic.safetensors"),
+            model.agent.params.to_safetensors(Vec::new())?,
+        )?;
+    }
+    Ok(result)
+}
+
+/// One row of `diag noise`: the expert with i.i.d. N(0, σ²) added to its steering command.
+#[derive(Clone, Debug, Serialize)]
+pub struct NoiseRow {
+    pub steer_sigma: f64,
+    pub scenario: Scenario,
+    pub traffic_vehicles: usize,
+    pub outcomes: DriveOutcomes,
+}
+
+/// The expert with i.i.d. steering noise of each σ in `sigmas` on `episodes` evaluation
+/// episodes of `scenario` (with and without traffic).
+pub fn noise_cmd(scenario: Scenario, sigmas: &[f64], episodes: usize) -> Result<Vec<NoiseRow>> {
+    if let Some(bad) = sigmas.iter().find(|s| !(s.is_finite() && **s >= 0.0)) {
+        bail!("diag noise: --sigma {bad}: expected finite values ≥ 0");
+    }
+    let mut rows = Vec::new();
+    for traffic_vehicles in [0, EnvConfig::new(scenario).traffic.vehicles] {
+        for &sigma in sigmas {
+            let mut config = EnvConfig::new(scenario);
+            config.render = false;
+            config.traffic.vehicles = traffic_vehicles;
+            let mut env = DrivingEnv::new(config)?;
+            let outcomes = drive_episodes(
+                &mut env,
+                (0..episodes as u64).map(|i| EVAL_SEED + i),
+                &ResetOptions::default(),
+                noisy_expert(sigma, sigma.to_bits()),
+            )?;
+            rows.push(NoiseRow {
+                steer_sigma: sigma,
+                scenario,
+                traffic_vehicles,
+                outcomes,
+            });
+        }
+    }
+    Ok(rows)
+}
+
+/// One row of `diag probe`: a ridge probe from one set of inputs to one quantity.
+#[derive(Clone, Debug, Serialize)]
+pub struct ProbeRow {
+    /// `[z, h]` (what the actor reads) or `z`.
+    pub inputs: String,
+    pub target: String,
+    /// RMSE of the probe on the held-out episodes' frames, in the target's unit.
+    pub rmse: f64,
+    /// RMSE of the training frames' mean on them: the probe explains nothing above this.
+    pub mean_rmse: f64,
+    /// Ridge penalty per sample, chosen on a validation split of the training episodes.
+    pub lambda: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct ProbeReport {
+    pub weights: String,
+    pub episodes: usize,
+    pub train_frames: usize,
+    pub test_frames: usize,
+    pub steer_sigma: f64,
+    pub rows: Vec<ProbeRow>,
+}
+
+/// Names and units of the probe's targets.
+pub const PROBE_TARGETS: [&str; 3] = [
+    "lateral deviation (m)",
+    "heading error (rad)",
+    "speed (m/s)",
+];
+
+/// Ridge probes from the world model's [z_t, h_{t−1}] (the actor's input) and from z_t alone
+/// to lateral deviation, heading error and speed. The expert with i.i.d. steering noise of
+/// σ `steer_sigma` drives `episodes` urban episodes (with traffic) through the exported
+/// networks of `weights` (posterior of each BEV, one token per step); the last quarter of the
+/// episodes is held out, and the penalty is chosen on the last fifth of the rest.
+pub fn probe_cmd(weights: &Path, episodes: usize, steer_sigma: f64) -> Result<ProbeReport> {
+    use dynadreamer_core::agent::pilot::{Driver, Pilot};
+    use dynadreamer_core::metrics::RidgeProbe;
+    if episodes < 8 {
+        bail!("diag probe: --episodes {episodes}: need at least 8 (a quarter is held out)");
+    }
+    let models = crate::demo_cmd::load_export(weights)?;
+    let card = &models.card;
+    let pilot = Pilot {
+        wm: &models.wm,
+        actor: None,
+        ego: models.ego.as_ref(),
+    };
+    let mut config = EnvConfig::new(Scenario::Urban).with_bev_size(card.wm.tokenizer.image);
+    config.render = true;
+    let mut env = DrivingEnv::new(config)?;
+    let (latent, width) = (card.wm.tokenizer.latent(), card.wm.width);
+    // Frames of each episode: [z, h] rows and the targets.
+    let mut frames: Vec<(Vec<f32>, Vec<f32>)> = Vec::new();
+    let mut wm_rng = ChaCha8Rng::seed_from_u64(1);
+    let mut rng = ChaCha8Rng::seed_from_u64(steer_sigma.to_bits() ^ 7);
+    for e in 0..episodes {
+        let (mut obs, mut info) = env.reset(EVAL_SEED + e as u64, &ResetOptions::default())?;
+        let mut driver = Driver::new(width, &candle_core::Device::Cpu)?;
+        let mut expert = Expert::new();
+        let (mut xs, mut ys) = (Vec::new(), Vec::new());
+        loop {
+            let state = info.ego.to_array().map(|x| x as f32);
+            let psi = pilot.identify(&mut driver, state)?;
+            let seen = pilot.encode(psi, &obs.bev, &mut wm_rng)?;
+            xs.extend(seen.z.flatten_all()?.to_vec1::<f32>()?);
+            xs.extend(driver.hidden().flatten_all()?.to_vec1::<f32>()?);
+            ys.extend([
+                info.lateral_deviation as f32,
+                info.heading_error as f32,
+                info.speed as f32,
+            ]);
+            let a = expert.act(&mut env);
+            let action = [
+                a.acc().clamp(-1.0, 1.0),
+                (a.steer() + steer_sigma * standard_normal(&mut rng)).clamp(-1.0, 1.0),
+            ];
+            pilot.advance(&mut driver, seen, action.map(|x| x as f32))?;
+            let step = env.step(action)?;
+            (obs, info) = (step.obs, step.info);
+            if info.end.is_some() {
+                break;
+            }
+        }
+        frames.push((xs, ys));
+    }
+    let test_from = episodes - episodes / 4;
+    let val_from = test_from - (test_from / 5).max(1);
+    let dim = latent + width;
+    let gather = |range: std::ops::Range<usize>, z_only: bool| -> (Vec<f32>, Vec<f32>) {
+        let (mut x, mut y) = (Vec::new(), Vec::new());
+        for (xs, ys) in &frames[range] {
+            for (row, target) in xs.chunks(dim).zip(ys.chunks(3)) {
+                x.extend_from_slice(if z_only { &row[..latent] } else { row });
+                y.extend_from_slice(target);
+            }
+        }
+        (x, y)
+    };
+    let mut rows = Vec::new();
+    let (mut train_frames, mut test_frames) = (0, 0);
+    for (name, z_only) in [("[z, h]", false), ("z", true)] {
+        let d = if z_only { latent } else { dim };
+        let (fit_x, fit_y) = gather(0..val_from, z_only);
+        let (val_x, val_y) = gather(val_from..test_from, z_only);
+        let (train_x, train_y) = gather(0..test_from, z_only);
+        let (test_x, test_y) = gather(test_from..episodes, z_only);
+        (train_frames, test_frames) = (train_y.len() / 3, test_y.len() / 3);
+        let fit = |x: &[f32], y: &[f32], lambda| {
+            RidgeProbe::fit(x, y, d, 3, lambda).map_err(anyhow::Error::msg)
+        };
+        let spread = |y: &[f32]| -> Vec<f64> {
+            (0..3)
+                .map(|k| {
+                    let column: Vec<f64> = y.iter().skip(k).step_by(3).map(|v| *v as f64).collect();
+                    dynadreamer_core::metrics::mean(&column)
+                })
+                .collect()
+        };
+        let train_mean = spread(&train_y);
+        let lambdas = [1e-4, 1e-3, 1e-2, 1e-1, 1.0];
+        let validation: Vec<Vec<f64>> = lambdas
+            .iter()
+            .map(|&lambda| Ok(fit(&fit_x, &fit_y, lambda)?.rmse(&val_x, &val_y)))
+            .collect::<Result<_>>()?;
+        let mut probes: Vec<Option<RidgeProbe>> = vec![None; lambdas.len()];
+        for k in 0..3 {
+            let best = (0..lambdas.len())
+                .min_by(|&a, &b| validation[a][k].total_cmp(&validation[b][k]))
+                .expect("several penalties");
+            if probes[best].is_none() {
+                probes[best] = Some(fit(&train_x, &train_y, lambdas[best])?);
+            }
+            let probe = probes[best].as_ref().expect("fitted above");
+            let n = test_y.len() / 3;
+            let mean_rmse = ((0..n)
+                .map(|i| (test_y[i * 3 + k] as f64 - train_mean[k]).powi(2))
+                .sum::<f64>()
+                / n.max(1) as f64)
+                .sqrt();
+            rows.push(ProbeRow {
+                inputs: name.into(),
+                target: PROBE_TARGETS[k].into(),
+                rmse: probe.rmse(&test_x, &test_y)[k],
+                mean_rmse,
+                lambda: lambdas[best],
+            });
+        }
+    }
+    Ok(ProbeReport {
+        weights: weights.display().to_string(),
+        episodes,
+        train_frames,
+        test_frames,
+        steer_sigma,
+        rows,
+    })
+}
