@@ -223,8 +223,7 @@ pub fn probe_cmd(weights: &Path, episodes: usize, steer_sigma: f64) -> Result<Pr
         actor: None,
         ego: models.ego.as_ref(),
     };
-    let mut config = EnvConfig::new(Scenario::Urban).with_bev_size(card.wm.tokenizer.image);
-    config.render = true;
+    let config = EnvConfig::new(Scenario::Urban).with_bev_size(card.wm.tokenizer.image);
     let mut env = DrivingEnv::new(config)?;
     let (latent, width) = (card.wm.tokenizer.latent(), card.wm.width);
     // Frames of each episode: [z, h] rows and the targets.
