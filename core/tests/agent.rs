@@ -294,6 +294,104 @@ fn continuation_weighting_equals_the_alive_mask_on_hard_terminations() {
     );
 }
 
+/// Behaviour cloning: actor steps on −log π(a_expert | s) alone fit the expert's actions, leave
+/// the critic alone, and a zero-weight cloning term leaves an actor-critic update unchanged.
+#[test]
+fn behaviour_cloning_fits_the_expert_and_weight_zero_changes_nothing() {
+    use dynadreamer_core::agent::Demonstrations;
+    let dev = Device::Cpu;
+    let (rows, inputs) = (64, 4);
+    let features = normal((rows, inputs), 70);
+    // The expert's actions: a smooth function of the state inside (−1, 1).
+    let targets = features
+        .narrow(1, 0, 2)
+        .unwrap()
+        .affine(0.4, 0.1)
+        .unwrap()
+        .tanh()
+        .unwrap();
+    let config = AgentConfig {
+        hidden: 64,
+        ..AgentConfig::smoke()
+    };
+    let mut agent = Agent::new(Params::seeded(5, &dev), config.clone(), inputs).unwrap();
+    let critic_before = agent.value(&features).unwrap().to_vec1::<f32>().unwrap();
+    let demos = Demonstrations {
+        features: &features,
+        actions: &targets,
+        weight: 1.0,
+    };
+    let first = agent.clone_step(&demos).unwrap();
+    let mut last = first;
+    for _ in 0..300 {
+        last = agent.clone_step(&demos).unwrap();
+    }
+    let mean = agent.actor().dist(&features).unwrap().mean;
+    let error = (mean - &targets)
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .mean_all()
+        .unwrap()
+        .sqrt()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(
+        last < first - 1.0 && error < 0.05,
+        "cloning loss {first} -> {last}, action RMSE {error}"
+    );
+    assert_eq!(
+        agent.value(&features).unwrap().to_vec1::<f32>().unwrap(),
+        critic_before,
+        "cloning steps move the actor only"
+    );
+
+    let horizon = 3;
+    let rollout = Rollout {
+        features: (0..=horizon).map(|t| normal((6, inputs), 80 + t)).collect(),
+        samples: (0..horizon).map(|t| normal((6, 2), 90 + t)).collect(),
+        rewards: (0..horizon)
+            .map(|_| Tensor::ones(6, candle_core::DType::F32, &dev).unwrap())
+            .collect(),
+        continues: (0..horizon)
+            .map(|_| Tensor::ones(6, candle_core::DType::F32, &dev).unwrap())
+            .collect(),
+        alive: (0..horizon)
+            .map(|_| Tensor::ones(6, candle_core::DType::F32, &dev).unwrap())
+            .collect(),
+    };
+    let fresh = || Agent::new(Params::seeded(6, &dev), config.clone(), inputs).unwrap();
+    let (mut plain, mut zero, mut cloned) = (fresh(), fresh(), fresh());
+    let plain_losses = plain.update(&rollout).unwrap();
+    let zero_losses = zero
+        .update_with(
+            &rollout,
+            Some(&Demonstrations {
+                weight: 0.0,
+                ..demos
+            }),
+        )
+        .unwrap();
+    let cloned_losses = cloned.update_with(&rollout, Some(&demos)).unwrap();
+    let actor_of = |a: &Agent| {
+        a.actor()
+            .dist(&features)
+            .unwrap()
+            .mean
+            .to_vec2::<f32>()
+            .unwrap()
+    };
+    assert_eq!(
+        actor_of(&zero),
+        actor_of(&plain),
+        "weight 0: the same update"
+    );
+    assert_eq!(zero_losses.critic, plain_losses.critic);
+    assert_ne!(actor_of(&cloned), actor_of(&plain));
+    assert!(cloned_losses.behaviour_cloning.is_some() && plain_losses.behaviour_cloning.is_none());
+}
+
 mod perfect_model {
     use super::*;
     use dynadreamer_core::agent::actor::clip_action;

@@ -13,20 +13,28 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use dynadreamer_core::agent::pilot::{uses_psi, Driver, Pilot};
-use dynadreamer_core::agent::{Agent, AgentConfig};
+use dynadreamer_core::agent::{Agent, AgentConfig, Demonstrations, ImaginationWeights};
 use dynadreamer_core::egodyn::data::Dataset;
-use dynadreamer_core::egodyn::train::Trainer;
+use dynadreamer_core::egodyn::train::{Trainer, UpdateLosses};
 use dynadreamer_core::egodyn::{EgoDynConfig, EgoDynamics, Normaliser};
 use dynadreamer_core::nn::Params;
 use dynadreamer_core::optim::{clip_scale, grad_norm, Adam};
 use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario, VehicleChoice};
+use dynadreamer_core::sim::expert::Expert;
 use dynadreamer_core::util::standard_normal;
-use dynadreamer_core::wm::model::{ContextInput, WarmUp, WmConfig, WorldModel};
-use rand::SeedableRng;
+use dynadreamer_core::wm::model::{ContextInput, WarmUp, WmBatch, WmConfig, WmLosses, WorldModel};
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::wm_cmd::SequenceSampler;
+
+/// The checkpoint file of the expert's actions at the demonstration steps.
+const DEMONSTRATIONS_FILE: &str = "demonstrations.safetensors";
+/// Pretraining updates between checkpoints (half an hour of pretraining is not redone).
+const PRETRAIN_CHECKPOINT_EVERY: usize = 250;
+/// Correlation time (s) of the demonstrations' noise, as `egodyn collect` uses.
+const DEMONSTRATION_NOISE_TIME: f64 = 0.25;
 
 /// Everything a training run is: the loop's schedule and the three modules' configs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -81,10 +89,63 @@ pub struct RunConfig {
     /// `fleet::scaled_pool_vehicle`), the wider pool an identifier may be trained on.
     #[serde(default = "train_pool")]
     pub vehicles: String,
+    /// MoDem's demonstration-accelerated start (off in `paper` and `smoke`; configs written
+    /// before it read as off).
+    #[serde(default)]
+    pub demonstrations: DemonstrationConfig,
 }
 
 fn train_pool() -> String {
     "train-pool".into()
+}
+
+/// MoDem's recipe (Hansen et al., ICLR 2023) with the privileged expert
+/// (`core::sim::expert`) as the demonstrator: expert-plus-noise episodes seed the replay in
+/// place of the random warm-up, the world model is pretrained on them alone while the actor is
+/// behaviour-cloned on [z_t, h_{t−1}] of the same batches, and a behaviour-cloning term on the
+/// demonstration steps of each online batch decays to zero. A deviation from the paper, listed
+/// in README's Design section; every field 0 is the paper's start.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DemonstrationConfig {
+    /// Env steps of demonstration episodes (the episode under way at the mark is finished);
+    /// they count towards `run.env_steps`. 0: the random warm-up.
+    pub steps: usize,
+    /// Largest stationary σ of the Ornstein-Uhlenbeck noise (correlation time 0.25 s) added to
+    /// the expert's steering and throttle; each episode draws its σ uniformly from [0, this],
+    /// so the replay holds clean driving and recoveries from perturbed states. The actor
+    /// clones the expert's own action, never the noise.
+    pub noise: f64,
+    /// World-model updates on the demonstrations alone, between the last demonstration and
+    /// the agent's first step.
+    pub pretrain_updates: usize,
+    /// Weight of the behaviour-cloning loss −log π(a_expert | z_t, h_{t−1}): one actor step
+    /// per pretraining update, then a term of the online actor loss on the batch's
+    /// demonstration steps, decaying linearly to 0 over `cloning_decay_updates` updates.
+    pub cloning_weight: f64,
+    pub cloning_decay_updates: usize,
+}
+
+impl DemonstrationConfig {
+    /// The `cpu` preset's recipe: 10,000 demonstration steps (about 90 episodes), 2,000
+    /// pretraining updates (about half an hour here), cloning decaying over 2,000 updates.
+    pub fn cpu() -> Self {
+        Self {
+            steps: 10_000,
+            noise: 0.3,
+            pretrain_updates: 2_000,
+            cloning_weight: 1.0,
+            cloning_decay_updates: 2_000,
+        }
+    }
+
+    /// The behaviour-cloning weight of online update `update` (counted from 0).
+    pub fn cloning_weight_at(&self, update: usize) -> f64 {
+        if self.cloning_decay_updates == 0 {
+            return 0.0;
+        }
+        self.cloning_weight * (1.0 - update as f64 / self.cloning_decay_updates as f64).max(0.0)
+    }
 }
 
 impl TrainConfig {
@@ -95,7 +156,19 @@ impl TrainConfig {
                 EgoDynConfig::paper(),
                 AgentConfig::paper(),
             ),
-            "cpu" => (WmConfig::cpu(), EgoDynConfig::cpu(), AgentConfig::cpu()),
+            // The actor-critic settings the perfect-model check drives with
+            // (results/agent/README.md): a 10× learning rate, σ ≤ 0.5, DreamerV3's
+            // continuation-weighted imagination.
+            "cpu" => (
+                WmConfig::cpu(),
+                EgoDynConfig::cpu(),
+                AgentConfig {
+                    learning_rate: 3e-4,
+                    max_std: 0.5,
+                    imagination_weights: ImaginationWeights::Continuation,
+                    ..AgentConfig::cpu()
+                },
+            ),
             "smoke" => (
                 WmConfig::smoke(),
                 EgoDynConfig::smoke(),
@@ -123,22 +196,30 @@ impl TrainConfig {
                 checkpoint_every: 64,
                 pretrained_egodyn: String::new(),
                 vehicles: train_pool(),
+                demonstrations: DemonstrationConfig::default(),
             },
             _ => RunConfig {
                 scenario: "urban".into(),
                 seed: 0,
-                env_steps: if name == "paper" { 1_000_000 } else { 34_000 },
+                // The cpu recipe's 3 hours here: demonstrations, half an hour of pretraining,
+                // 4,500 online updates.
+                env_steps: if name == "paper" { 1_000_000 } else { 28_000 },
                 warmup_steps: 1024,
                 train_every: if name == "paper" { 1 } else { 4 },
                 replay_capacity: 100_000,
                 imagination_context: 8,
                 imagination_horizon: 16,
                 imagination_repeats: 1,
-                imagination_starts: 0,
+                imagination_starts: if name == "paper" { 0 } else { 128 },
                 log_every: 10,
                 checkpoint_every: 2_000,
                 pretrained_egodyn: String::new(),
                 vehicles: train_pool(),
+                demonstrations: if name == "paper" {
+                    DemonstrationConfig::default()
+                } else {
+                    DemonstrationConfig::cpu()
+                },
             },
         };
         Ok(Self {
@@ -224,6 +305,9 @@ pub struct TrainSummary {
 pub(crate) struct LoopState {
     pub(crate) env_steps: usize,
     updates: usize,
+    /// Pretraining updates done (states written before MoDem's recipe read as 0).
+    #[serde(default)]
+    pretrain_updates: usize,
     episode: u64,
     returns: Vec<f64>,
     noise: [f64; 2],
@@ -279,6 +363,8 @@ struct Modules<'a> {
     agent: &'a Agent,
     ego: Option<&'a Trainer>,
     replay: &'a Dataset,
+    /// The expert's action at each demonstration step (the replay's first steps).
+    demonstration_labels: &'a [[f32; 2]],
 }
 
 /// Writes `out/checkpoint` atomically: into `checkpoint.tmp`, then renamed over the old one.
@@ -307,6 +393,14 @@ fn save_checkpoint(out: &Path, state: &LoopState, m: Modules<'_>) -> Result<()> 
         m.agent.params.to_safetensors(Vec::new())?,
     )?;
     std::fs::write(tmp.join("replay.safetensors"), m.replay.to_safetensors()?)?;
+    if !m.demonstration_labels.is_empty() {
+        let n = m.demonstration_labels.len();
+        let labels = Tensor::from_vec(m.demonstration_labels.concat(), (n, 2), &Device::Cpu)?;
+        write_safetensors(
+            &tmp.join(DEMONSTRATIONS_FILE),
+            vec![("labels".into(), labels)],
+        )?;
+    }
     // The state goes last: a checkpoint without it is incomplete and never used.
     std::fs::write(tmp.join("state.json"), serde_json::to_vec(state)?)?;
     // The previous checkpoint stays as `checkpoint.prev`, the fallback for a damaged newest.
@@ -328,6 +422,7 @@ struct Restored {
     optim: std::collections::HashMap<String, Tensor>,
     replay: Dataset,
     egodyn: Option<Vec<u8>>,
+    demonstration_labels: Vec<[f32; 2]>,
 }
 
 /// A checkpoint's `state.json`.
@@ -346,7 +441,29 @@ fn read_checkpoint(dir: &Path) -> Result<Restored> {
         Some(_) => Some(std::fs::read(dir.join("egodyn.safetensors"))?),
         None => None,
     };
+    let labels_path = dir.join(DEMONSTRATIONS_FILE);
+    let demonstration_labels = if labels_path.exists() {
+        let labels = read_safetensors(&labels_path)?;
+        let labels = labels
+            .get("labels")
+            .with_context(|| format!("{} has no `labels`", labels_path.display()))?;
+        let rows = labels
+            .to_vec2::<f32>()
+            .with_context(|| format!("{}: `labels` is not (N, 2)", labels_path.display()))?;
+        if rows.len() > replay.len() || rows.iter().any(|r| r.len() != 2) {
+            bail!(
+                "{}: {} labels of width 2 expected for at most {} replay steps",
+                labels_path.display(),
+                rows.len(),
+                replay.len()
+            );
+        }
+        rows.into_iter().map(|r| [r[0], r[1]]).collect()
+    } else {
+        Vec::new()
+    };
     Ok(Restored {
+        demonstration_labels,
         wm: read_safetensors(&dir.join("wm.safetensors"))?,
         agent: read_safetensors(&dir.join("agent.safetensors"))?,
         optim: read_safetensors(&dir.join("optim.safetensors"))?,
@@ -413,6 +530,21 @@ pub fn train(
             rc.imagination_context + rc.imagination_horizon
         );
     }
+    let dc = &rc.demonstrations;
+    if dc.steps == 0 && (dc.pretrain_updates > 0 || dc.cloning_weight > 0.0) {
+        bail!(
+            "run.demonstrations: pretrain_updates {} and cloning_weight {} need demonstrations              (run.demonstrations.steps is 0)",
+            dc.pretrain_updates,
+            dc.cloning_weight
+        );
+    }
+    if !(dc.noise >= 0.0 && dc.noise.is_finite() && dc.cloning_weight >= 0.0) {
+        bail!(
+            "run.demonstrations: noise {} and cloning_weight {} must be finite and ≥ 0",
+            dc.noise,
+            dc.cloning_weight
+        );
+    }
     if rc.imagination_repeats == 0 {
         bail!("run.imagination_repeats must be at least 1");
     }
@@ -468,6 +600,8 @@ pub fn train(
     let mut updates = 0usize;
     let mut episode = 0u64;
     let mut first_step = 0usize;
+    let mut pretrain_updates = 0usize;
+    let mut demo_labels: Vec<[f32; 2]> = Vec::new();
     let resumed = checkpoint.is_some();
     if let Some(r) = checkpoint {
         let s = r.state;
@@ -489,6 +623,8 @@ pub fn train(
         agent.normaliser = s.normaliser.clone();
         agent.updates = s.agent_updates;
         replay = r.replay;
+        demo_labels = r.demonstration_labels;
+        pretrain_updates = s.pretrain_updates;
         if let (Some((ego_config, ego_updates, ego_rng, ego_step)), Some(bytes)) =
             (s.egodyn.clone(), r.egodyn)
         {
@@ -513,8 +649,11 @@ pub fn train(
             .filter(|l| {
                 serde_json::from_str::<serde_json::Value>(l)
                     .ok()
-                    .and_then(|v| v["env_steps"].as_u64())
-                    .is_some_and(|n| n as usize <= first_step)
+                    .is_some_and(|v| {
+                        let steps = v["env_steps"].as_u64().map(|n| n as usize);
+                        let pretrain = v["pretrain_updates"].as_u64().unwrap_or(0) as usize;
+                        steps.is_some_and(|n| n <= first_step) && pretrain <= pretrain_updates
+                    })
             })
             .map(|l| format!("{l}\n"))
             .collect();
@@ -527,16 +666,127 @@ pub fn train(
         .truncate(!resumed)
         .open(out.join("metrics.jsonl"))?;
     let mut last_checkpoint = first_step;
+    // Writes the checkpoint of the loop as it stands after `$env_steps` env steps. An episode
+    // in progress is not saved (the replay keeps closed episodes only): the resumed run starts
+    // the next episode, the steps spent stay counted.
+    macro_rules! checkpoint {
+        ($env_steps:expr) => {{
+            let closed = replay.episodes.last().map_or(0, |e| e.start + e.len);
+            let state = LoopState {
+                env_steps: $env_steps,
+                updates,
+                pretrain_updates,
+                episode: episode + u64::from(replay.len() > closed),
+                returns: returns.clone(),
+                noise,
+                rng: rng.clone(),
+                wm_rng: wm_rng.clone(),
+                actor_rng: actor_rng.clone(),
+                seconds: seconds_before + started.elapsed().as_secs_f64(),
+                seconds_env,
+                seconds_wm,
+                seconds_agent,
+                wm_adam_step: wm_opt.state().step,
+                actor_adam_step: agent.optimiser_states()[0].step,
+                critic_adam_step: agent.optimiser_states()[1].step,
+                normaliser: agent.normaliser.clone(),
+                agent_updates: agent.updates,
+                egodyn: ego.as_ref().map(|t| {
+                    let (adam, stream) = t.state();
+                    (t.model.config.clone(), t.updates, stream.clone(), adam.step)
+                }),
+            };
+            let modules = Modules {
+                wm_params: &wm_params,
+                wm_opt: &wm_opt,
+                agent: &agent,
+                ego: ego.as_ref(),
+                replay: &replay,
+                demonstration_labels: &demo_labels[..demo_labels.len().min(closed)],
+            };
+            save_checkpoint(out, &state, modules)?;
+        }};
+    }
     let (mut obs, mut info) = env.reset(rc.seed + episode, &options)?;
     let mut driver = Driver::new(config.wm.width, &device)?;
     let mut episode_return = 0.0f64;
     let mut state = info.ego.to_array().map(|x| x as f32);
+    let mut demo_episode = dc.steps > first_step;
+    let mut expert = Expert::new();
+    let demo_keep = (-dynadreamer_core::sim::chassis::STEP_DT / DEMONSTRATION_NOISE_TIME).exp();
+    let mut demo_sigma = 0.0;
+    if demo_episode {
+        noise = [0.0; 2];
+        demo_sigma = dc.noise * rng.random::<f64>();
+    }
     for step in first_step..rc.env_steps {
+        if !demo_episode && pretrain_updates < dc.pretrain_updates {
+            // MoDem's pretraining: the world model on the demonstrations alone, the actor
+            // cloning the expert on the same batches' features.
+            while pretrain_updates < dc.pretrain_updates {
+                let t_wm = Instant::now();
+                let planned = (rc.env_steps - step) / rc.train_every + 1 + dc.pretrain_updates
+                    - pretrain_updates;
+                let wm_step = world_model_step(
+                    config,
+                    &replay,
+                    (&mut ego, &mut pretrained, planned),
+                    (&wm, &wm_vars, &mut wm_opt),
+                    (&mut rng, &mut wm_rng),
+                    &device,
+                )?;
+                let cloning = match dc.cloning_weight > 0.0 {
+                    true => demonstration_rows(&wm_step, &demo_labels, &replay, &device)?,
+                    false => None,
+                };
+                let cloning = cloning
+                    .map(|(features, actions)| {
+                        agent.clone_step(&Demonstrations {
+                            features: &features,
+                            actions: &actions,
+                            weight: dc.cloning_weight,
+                        })
+                    })
+                    .transpose()?;
+                seconds_wm += t_wm.elapsed().as_secs_f64();
+                pretrain_updates += 1;
+                let l = &wm_step.losses;
+                if pretrain_updates.is_multiple_of(rc.log_every.max(1)) {
+                    writeln!(
+                        log,
+                        "{}",
+                        serde_json::json!({
+                            "env_steps": step, "pretrain_updates": pretrain_updates,
+                            "wm": wm_metrics(l, wm_step.grad_norm)?,
+                            "egodyn": wm_step.ego,
+                            "behaviour_cloning": cloning,
+                        })
+                    )?;
+                }
+                if pretrain_updates.is_multiple_of(PRETRAIN_CHECKPOINT_EVERY)
+                    || pretrain_updates == dc.pretrain_updates
+                {
+                    checkpoint!(step);
+                }
+            }
+        }
         let t_env = Instant::now();
-        // Random, temporally smooth actions until the first update; then the agent drives
-        // through the world model: ψ_t of x_t, z_t of the BEV, a_t from [z_t, h_{t−1}], and the
-        // token (z_t, a_t, ψ_t) advances h.
-        let action: [f32; 2] = if updates == 0 {
+        // Until the first update: demonstrations (the expert plus noise) or random, temporally
+        // smooth actions. Then the agent drives through the world model: ψ_t of x_t, z_t of
+        // the BEV, a_t from [z_t, h_{t−1}], and the token (z_t, a_t, ψ_t) advances h.
+        let action: [f32; 2] = if demo_episode {
+            let a = expert.act(&mut env);
+            let label = [a.acc() as f32, a.steer() as f32];
+            let drive = (1.0 - demo_keep * demo_keep).sqrt();
+            for n in &mut noise {
+                *n = demo_keep * *n + drive * demo_sigma * standard_normal(&mut rng);
+            }
+            demo_labels.push(label);
+            [
+                (a.acc() + noise[0]).clamp(-1.0, 1.0) as f32,
+                (a.steer() + noise[1]).clamp(-1.0, 1.0) as f32,
+            ]
+        } else if updates == 0 && dc.steps == 0 {
             let drive = (1.0 - keep * keep).sqrt();
             noise[0] = keep * noise[0] + drive * 0.6 * standard_normal(&mut rng);
             noise[1] = keep * noise[1] + drive * 0.4 * standard_normal(&mut rng);
@@ -575,9 +825,15 @@ pub fn train(
                 &info.vehicle,
                 scenario.name(),
             );
+            if demo_episode {
+                // The terminal step's action is padding, never cloned.
+                demo_labels.push([0.0; 2]);
+            }
             let steps_before = replay.len();
             replay.trim(rc.replay_capacity);
-            latent_cache.drop_front(steps_before - replay.len());
+            let dropped = steps_before - replay.len();
+            latent_cache.drop_front(dropped);
+            demo_labels.drain(..dropped.min(demo_labels.len()));
             writeln!(
                 log,
                 "{}",
@@ -594,55 +850,37 @@ pub fn train(
             state = info.ego.to_array().map(|x| x as f32);
             driver = Driver::new(config.wm.width, &device)?;
             episode_return = 0.0;
+            demo_episode = dc.steps > step + 1;
+            if demo_episode {
+                (expert, noise) = (Expert::new(), [0.0; 2]);
+                demo_sigma = dc.noise * rng.random::<f64>();
+            }
         }
         seconds_env += t_env.elapsed().as_secs_f64();
         progress(step + 1, rc.env_steps);
 
+        let demonstrations_done = !demo_episode && pretrain_updates >= dc.pretrain_updates;
         let ready = step + 1 >= rc.warmup_steps
+            && demonstrations_done
             && replay.episodes.iter().any(|e| e.len >= config.wm.seq_len);
         if ready && (step + 1).is_multiple_of(rc.train_every) {
             let t_wm = Instant::now();
-            if ego.is_none() && uses_psi(config.wm.variant) {
-                let model = match pretrained.take() {
-                    Some(model) => model,
-                    None => {
-                        let norm = Normaliser::from_fleet(replay.state_scale());
-                        // Trained online, the identifier never finishes, so there is no
-                        // imagination-encoder phase after it: one encoder reads both, and
-                        // L_cons, if weighed for that phase, waits with it.
-                        let phase = config.egodyn.imagination_updates > 0;
-                        let egodyn_config = EgoDynConfig {
-                            updates: (rc.env_steps - step) / rc.train_every + 1,
-                            seed: rc.seed,
-                            imagination_updates: 0,
-                            alpha_consistency: if phase {
-                                0.0
-                            } else {
-                                config.egodyn.alpha_consistency
-                            },
-                            ..config.egodyn.clone()
-                        };
-                        EgoDynamics::new(egodyn_config, norm, &device)?
-                    }
-                };
-                ego = Some(Trainer::new(model, &replay)?);
-            }
-            let ego_losses = match ego.as_mut() {
-                Some(trainer) if rc.pretrained_egodyn.is_empty() => Some(trainer.update(&replay)?),
-                _ => None,
-            };
-            let model = ego.as_ref().map(|t| &t.model);
-            let sampler = SequenceSampler::new(
+            let planned = (rc.env_steps - step) / rc.train_every + 1;
+            let wm_step = world_model_step(
+                config,
                 &replay,
-                &config.wm,
-                model.filter(|_| uses_psi(config.wm.variant)),
+                (&mut ego, &mut pretrained, planned),
+                (&wm, &wm_vars, &mut wm_opt),
+                (&mut rng, &mut wm_rng),
+                &device,
             )?;
-            let starts = sampler.training_starts(config.wm.batch, &mut rng);
-            let batch = sampler.batch(&starts, &config.wm, &device)?;
-            let l = wm.losses(&batch, &mut wm_rng)?;
-            let grads = l.total.backward()?;
-            let wm_norm = grad_norm(&wm_vars, &grads)?;
-            wm_opt.step_scaled(&grads, clip_scale(wm_norm, crate::wm_cmd::WM_GRAD_CLIP))?;
+            let WmStep {
+                ref starts,
+                ref batch,
+                losses: ref l,
+                grad_norm: wm_norm,
+                ego: ego_losses,
+            } = wm_step;
             seconds_wm += t_wm.elapsed().as_secs_f64();
 
             let t_agent = Instant::now();
@@ -653,7 +891,7 @@ pub fn train(
             let k_ctx = rc.imagination_context;
             let t_len = config.wm.seq_len;
             let has_successor = batch.transition_mask.to_vec2::<f32>()?;
-            latent_cache.store(&starts, &l.latents, batch.psi.as_ref(), &batch.frame_mask)?;
+            latent_cache.store(starts, &l.latents, batch.psi.as_ref(), &batch.frame_mask)?;
             // The first replay step of each start's context window, the batch's first.
             let mut chosen: Vec<usize> = (0..=t_len - k_ctx)
                 .flat_map(|o| (0..starts.len()).map(move |b| (o, b)))
@@ -739,23 +977,30 @@ pub fn train(
                     )?,
                 })
             };
-            let agent_losses = rollout.map(|r| agent.update(&r)).transpose()?;
+            let weight = dc.cloning_weight_at(updates);
+            let cloned = match weight > 0.0 {
+                true => demonstration_rows(&wm_step, &demo_labels, &replay, &device)?,
+                false => None,
+            };
+            let demos = cloned.as_ref().map(|(features, actions)| Demonstrations {
+                features,
+                actions,
+                weight,
+            });
+            let agent_losses = rollout
+                .map(|r| agent.update_with(&r, demos.as_ref()))
+                .transpose()?;
             seconds_agent += t_agent.elapsed().as_secs_f64();
             updates += 1;
             if updates.is_multiple_of(rc.log_every.max(1)) {
-                let scalar = |t: &Tensor| t.to_scalar::<f32>();
                 writeln!(
                     log,
                     "{}",
                     serde_json::json!({
                         "env_steps": step + 1, "updates": updates,
-                        "wm": {
-                            "total": scalar(&l.total)?, "reconstruction": scalar(&l.reconstruction)?,
-                            "reward": scalar(&l.reward)?, "continuation": scalar(&l.continuation)?,
-                            "dynamics": scalar(&l.dynamics)?, "representation": scalar(&l.representation)?,
-                            "kl": scalar(&l.kl)?, "grad_norm": wm_norm,
-                        },
-                        "egodyn": ego_losses.map(|e| serde_json::json!({"total": e.total, "aux": e.aux, "param": e.param, "grad_norm": e.grad_norm})),
+                        "wm": wm_metrics(l, wm_norm)?,
+                        "egodyn": ego_losses,
+                        "behaviour_cloning_weight": weight,
                         "agent": agent_losses,
                         "imagination": {"starts": imagination_starts, "episodes": imagination_episodes},
                         "env_steps_per_sec": (step + 1) as f64 / (seconds_before + started.elapsed().as_secs_f64()),
@@ -765,40 +1010,7 @@ pub fn train(
             }
         }
         if step + 1 >= last_checkpoint + rc.checkpoint_every.max(1) || step + 1 == rc.env_steps {
-            // An episode in progress is not saved (the replay keeps closed episodes only):
-            // the resumed run starts the next episode, the steps spent stay counted.
-            let closed = replay.episodes.last().map_or(0, |e| e.start + e.len);
-            let state = LoopState {
-                env_steps: step + 1,
-                updates,
-                episode: episode + u64::from(replay.len() > closed),
-                returns: returns.clone(),
-                noise,
-                rng: rng.clone(),
-                wm_rng: wm_rng.clone(),
-                actor_rng: actor_rng.clone(),
-                seconds: seconds_before + started.elapsed().as_secs_f64(),
-                seconds_env,
-                seconds_wm,
-                seconds_agent,
-                wm_adam_step: wm_opt.state().step,
-                actor_adam_step: agent.optimiser_states()[0].step,
-                critic_adam_step: agent.optimiser_states()[1].step,
-                normaliser: agent.normaliser.clone(),
-                agent_updates: agent.updates,
-                egodyn: ego.as_ref().map(|t| {
-                    let (adam, stream) = t.state();
-                    (t.model.config.clone(), t.updates, stream.clone(), adam.step)
-                }),
-            };
-            let modules = Modules {
-                wm_params: &wm_params,
-                wm_opt: &wm_opt,
-                agent: &agent,
-                ego: ego.as_ref(),
-                replay: &replay,
-            };
-            save_checkpoint(out, &state, modules)?;
+            checkpoint!(step + 1);
             last_checkpoint = step + 1;
         }
     }
@@ -815,6 +1027,134 @@ pub fn train(
         seconds_agent,
         mean_return_last_10: tail.iter().sum::<f64>() / tail.len().max(1) as f64,
     })
+}
+
+/// A world-model update's losses as a metrics line reports them.
+fn wm_metrics(l: &WmLosses, grad_norm: f64) -> Result<serde_json::Value> {
+    let scalar = |t: &Tensor| t.to_scalar::<f32>();
+    Ok(serde_json::json!({
+        "total": scalar(&l.total)?, "reconstruction": scalar(&l.reconstruction)?,
+        "reward": scalar(&l.reward)?, "continuation": scalar(&l.continuation)?,
+        "dynamics": scalar(&l.dynamics)?, "representation": scalar(&l.representation)?,
+        "kl": scalar(&l.kl)?, "grad_norm": grad_norm,
+    }))
+}
+
+/// One world-model update (and, for an identifier trained online, one ego-dynamics update).
+struct WmStep {
+    /// The replay step each of the batch's sequences starts at.
+    starts: Vec<usize>,
+    batch: WmBatch,
+    losses: WmLosses,
+    grad_norm: f64,
+    ego: Option<UpdateLosses>,
+}
+
+/// Draws a batch and takes one world-model step. The ego-dynamics module is made on first use:
+/// the pretrained one, or one trained from scratch on the replay over `planned` updates.
+fn world_model_step(
+    config: &TrainConfig,
+    replay: &Dataset,
+    (ego, pretrained, planned): (&mut Option<Trainer>, &mut Option<EgoDynamics>, usize),
+    (wm, wm_vars, wm_opt): (&WorldModel, &[candle_core::Var], &mut Adam),
+    (rng, wm_rng): (&mut ChaCha8Rng, &mut ChaCha8Rng),
+    device: &Device,
+) -> Result<WmStep> {
+    if ego.is_none() && uses_psi(config.wm.variant) {
+        let model = match pretrained.take() {
+            Some(model) => model,
+            None => {
+                let norm = Normaliser::from_fleet(replay.state_scale());
+                // Trained online, the identifier never finishes, so there is no
+                // imagination-encoder phase after it: one encoder reads both, and L_cons, if
+                // weighed for that phase, waits with it.
+                let phase = config.egodyn.imagination_updates > 0;
+                let egodyn_config = EgoDynConfig {
+                    updates: planned,
+                    seed: config.run.seed,
+                    imagination_updates: 0,
+                    alpha_consistency: if phase {
+                        0.0
+                    } else {
+                        config.egodyn.alpha_consistency
+                    },
+                    ..config.egodyn.clone()
+                };
+                EgoDynamics::new(egodyn_config, norm, device)?
+            }
+        };
+        *ego = Some(Trainer::new(model, replay)?);
+    }
+    let ego_losses = match ego.as_mut() {
+        Some(trainer) if config.run.pretrained_egodyn.is_empty() => Some(trainer.update(replay)?),
+        _ => None,
+    };
+    let model = ego.as_ref().map(|t| &t.model);
+    let sampler = SequenceSampler::new(
+        replay,
+        &config.wm,
+        model.filter(|_| uses_psi(config.wm.variant)),
+    )?;
+    let starts = sampler.training_starts(config.wm.batch, rng);
+    let batch = sampler.batch(&starts, &config.wm, device)?;
+    let losses = wm.losses(&batch, wm_rng)?;
+    let grads = losses.total.backward()?;
+    let norm = grad_norm(wm_vars, &grads)?;
+    wm_opt.step_scaled(&grads, clip_scale(norm, crate::wm_cmd::WM_GRAD_CLIP))?;
+    Ok(WmStep {
+        starts,
+        batch,
+        losses,
+        grad_norm: norm,
+        ego: ego_losses,
+    })
+}
+
+/// The actor's features [z_t, h_{t−1}] (N, F) and the expert's actions (N, 2) at the batch's
+/// demonstration steps (replay steps below `labels.len()`) that have a successor; a
+/// sequence's first step counts only where it starts its episode (there h_{−1} = 0 is right).
+/// None when the batch holds no such step.
+fn demonstration_rows(
+    step: &WmStep,
+    labels: &[[f32; 2]],
+    replay: &Dataset,
+    device: &Device,
+) -> Result<Option<(Tensor, Tensor)>> {
+    let f32 = candle_core::DType::F32;
+    let z = step.losses.latents.to_dtype(f32)?;
+    let h = step.losses.hidden.to_dtype(f32)?;
+    let (b, t, latent) = z.dims3()?;
+    let width = h.dim(2)?;
+    let has_successor = step.batch.transition_mask.to_vec2::<f32>()?;
+    let mut rows = Vec::new();
+    let mut actions = Vec::new();
+    for (row, &first) in step.starts.iter().enumerate() {
+        let opens_episode = replay.episode(first).start == first;
+        for i in 0..t {
+            let index = first + i;
+            if index < labels.len() && has_successor[row][i] > 0.5 && (i > 0 || opens_episode) {
+                rows.push((row * t + i) as u32);
+                actions.extend_from_slice(&labels[index]);
+            }
+        }
+    }
+    if rows.is_empty() {
+        return Ok(None);
+    }
+    let previous = Tensor::cat(
+        &[
+            Tensor::zeros((b, 1, width), f32, device)?,
+            h.narrow(1, 0, t - 1)?,
+        ],
+        1,
+    )?;
+    let features = Tensor::cat(&[z, previous], 2)?.reshape((b * t, latent + width))?;
+    let n = rows.len();
+    let index = Tensor::from_vec(rows, n, device)?;
+    Ok(Some((
+        features.index_select(&index, 0)?,
+        Tensor::from_vec(actions, (n, 2), device)?,
+    )))
 }
 
 /// Which per-step quantity [`LatentCache::gather`] stacks.

@@ -551,3 +551,108 @@ fn extra_imagination_starts_come_from_across_the_replay() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// MoDem's recipe: expert-plus-noise episodes seed the replay with the expert's own actions as
+/// labels, the world model pretrains on them while the actor clones the expert (its loss
+/// falls), the cloning term then decays over the online updates, and a run stopped at the end
+/// of its demonstrations resumes into the very same pretraining.
+#[test]
+fn demonstrations_seed_the_replay_pretrain_and_clone() {
+    let root = std::env::temp_dir().join(format!("dd-demos-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let config = TrainConfig::preset("smoke")
+        .unwrap()
+        .with_overrides(&[
+            "run.env_steps=700".into(),
+            "run.demonstrations.steps=100".into(),
+            "run.demonstrations.noise=0.2".into(),
+            "run.demonstrations.pretrain_updates=40".into(),
+            "run.demonstrations.cloning_weight=1.0".into(),
+            "run.demonstrations.cloning_decay_updates=4".into(),
+        ])
+        .unwrap();
+    let lines = |dir: &std::path::Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(dir.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let whole = root.join("whole");
+    train(&config, &whole, false, |_, _| {}).unwrap();
+    let log = lines(&whole);
+    // The first episode is the expert's (the demonstrations run past step 100 to its end).
+    let first = log
+        .iter()
+        .find(|l| l.get("episode_return").is_some())
+        .unwrap();
+    let demo_end = first["env_steps"].as_u64().unwrap();
+    assert!(demo_end >= 100, "{first}");
+    assert!(first["episode_length"].as_u64().unwrap() > 50, "{first}");
+    let pretrain: Vec<&serde_json::Value> = log
+        .iter()
+        .filter(|l| l.get("pretrain_updates").is_some())
+        .collect();
+    assert_eq!(pretrain.len(), 40);
+    assert!(pretrain.iter().all(|l| l["env_steps"] == demo_end));
+    let cloning: Vec<f64> = pretrain
+        .iter()
+        .map(|l| l["behaviour_cloning"].as_f64().unwrap())
+        .collect();
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    assert!(
+        mean(&cloning[30..]) < mean(&cloning[..10]) - 0.1,
+        "cloning loss {:.3} -> {:.3}",
+        mean(&cloning[..10]),
+        mean(&cloning[30..])
+    );
+    // Online updates carry a cloning term decaying 1, 0.75, 0.5, 0.25, 0.
+    let weights: Vec<f64> = log
+        .iter()
+        .filter_map(|l| l["behaviour_cloning_weight"].as_f64())
+        .collect();
+    assert!(weights.len() > 5, "{} online updates", weights.len());
+    assert_eq!(weights[..5], [1.0, 0.75, 0.5, 0.25, 0.0]);
+    assert!(weights[5..].iter().all(|&w| w == 0.0));
+
+    // Stopped where the demonstrations end: the checkpoint holds one label per replay step.
+    let resumed = root.join("resumed");
+    let stopped = config
+        .with_overrides(&[format!("run.env_steps={demo_end}")])
+        .unwrap();
+    train(&stopped, &resumed, false, |_, _| {}).unwrap();
+    let checkpoint = resumed.join("checkpoint");
+    let replay = dynadreamer_core::egodyn::data::Dataset::from_safetensors(
+        &std::fs::read(checkpoint.join("replay.safetensors")).unwrap(),
+    )
+    .unwrap();
+    let labels = candle_core::safetensors::load(
+        checkpoint.join("demonstrations.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    assert_eq!(labels["labels"].dims(), [replay.len(), 2]);
+    assert!(lines(&resumed)
+        .iter()
+        .all(|l| l.get("pretrain_updates").is_none()));
+    train(&config, &resumed, true, |_, _| {}).unwrap();
+    let pretrain_of = |log: &[serde_json::Value]| -> Vec<serde_json::Value> {
+        log.iter()
+            .filter(|l| l.get("pretrain_updates").is_some())
+            .cloned()
+            .collect()
+    };
+    assert_eq!(pretrain_of(&lines(&resumed)), pretrain_of(&log));
+
+    // Pretraining or cloning without demonstrations is a named error.
+    let bad = TrainConfig::preset("smoke")
+        .unwrap()
+        .with_overrides(&["run.demonstrations.pretrain_updates=5".into()])
+        .unwrap();
+    let err = format!(
+        "{:#}",
+        train(&bad, &root.join("bad"), false, |_, _| {}).unwrap_err()
+    );
+    assert!(err.contains("run.demonstrations"), "{err}");
+    let _ = std::fs::remove_dir_all(&root);
+}

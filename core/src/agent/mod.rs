@@ -130,6 +130,15 @@ pub struct Rollout {
     pub alive: Vec<Tensor>,
 }
 
+/// Expert-labelled real states for behaviour cloning (MoDem's policy pretraining, and its
+/// decaying term during online training): the actor's features [z_t, h_{t−1}] (N, F) and the
+/// expert's actions (N, A), weighed by `weight` against the imagination loss.
+pub struct Demonstrations<'a> {
+    pub features: &'a Tensor,
+    pub actions: &'a Tensor,
+    pub weight: f64,
+}
+
 /// What one agent update reports, by name.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct AgentLosses {
@@ -141,6 +150,9 @@ pub struct AgentLosses {
     pub return_scale: f32,
     pub actor_grad_norm: f64,
     pub critic_grad_norm: f64,
+    /// −log π(a_expert | s) per demonstration, when the update had demonstrations.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub behaviour_cloning: Option<f32>,
 }
 
 pub struct Agent {
@@ -281,8 +293,34 @@ impl Agent {
         })
     }
 
+    /// Mean −log π(a | s) of demonstrations: the behaviour-cloning loss.
+    pub fn behaviour_cloning_loss(&self, demos: &Demonstrations<'_>) -> Result<Tensor> {
+        let dist = self.actor.dist(&demos.features.detach())?;
+        dist.log_prob(&demos.actions.detach())?.mean_all()?.neg()
+    }
+
+    /// One Adam step of the actor on the behaviour-cloning loss alone (`demos.weight` scales
+    /// it); the critic is untouched. Returns the loss before the step.
+    pub fn clone_step(&mut self, demos: &Demonstrations<'_>) -> Result<f32> {
+        let loss = self.behaviour_cloning_loss(demos)?;
+        let grads = loss.affine(demos.weight, 0.0)?.backward()?;
+        let norm = grad_norm(&self.actor_vars, &grads)?;
+        self.actor_opt
+            .step_scaled(&grads, clip_scale(norm, self.config.grad_clip))?;
+        loss.to_scalar()
+    }
+
     /// One actor and one critic update on `rollout`, then the slow critic's EMA step.
     pub fn update(&mut self, rollout: &Rollout) -> Result<AgentLosses> {
+        self.update_with(rollout, None)
+    }
+
+    /// `update`, the actor's loss plus `weight` × the behaviour-cloning loss of `demos`.
+    pub fn update_with(
+        &mut self,
+        rollout: &Rollout,
+        demos: Option<&Demonstrations<'_>>,
+    ) -> Result<AgentLosses> {
         let horizon = rollout.samples.len();
         if horizon == 0 || rollout.features.len() != horizon + 1 {
             return Err(candle_core::Error::Msg(format!(
@@ -334,6 +372,13 @@ impl Agent {
         let reinforce = (log_prob * &advantages)?.mul(&weights)?.sum_all()?;
         let bonus = entropy.mul(&weights)?.sum_all()?;
         let actor_loss = ((reinforce + bonus.affine(c.entropy, 0.0)?)?.neg()? / weight_sum)?;
+        let cloning = demos
+            .map(|d| Ok::<_, candle_core::Error>((self.behaviour_cloning_loss(d)?, d.weight)))
+            .transpose()?;
+        let actor_loss = match &cloning {
+            Some((bc, weight)) => (&actor_loss + bc.affine(*weight, 0.0)?)?,
+            None => actor_loss,
+        };
 
         let step_logits = logits.narrow(0, 0, horizon * batch)?;
         let critic_loss = (self.critic.loss(&step_logits, &flat, &weights)?
@@ -361,6 +406,7 @@ impl Agent {
             return_scale: scale,
             actor_grad_norm: actor_norm,
             critic_grad_norm: critic_norm,
+            behaviour_cloning: cloning.map(|(bc, _)| bc.to_scalar()).transpose()?,
         })
     }
 }

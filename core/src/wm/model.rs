@@ -222,6 +222,9 @@ pub struct WmLosses {
     pub kl: Tensor,
     /// The posterior samples z (B, T, latent), detached: imagination contexts.
     pub latents: Tensor,
+    /// h_t of each token (B, T, width), detached: with `latents`, the actor's features of the
+    /// batch's real steps (behaviour cloning reads [z_t, h_{t−1}]).
+    pub hidden: Tensor,
 }
 
 pub struct WorldModel {
@@ -405,6 +408,7 @@ impl WorldModel {
             representation,
             kl,
             latents: z.detach(),
+            hidden: h.detach(),
         })
     }
 }
