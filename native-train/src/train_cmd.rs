@@ -1130,9 +1130,9 @@ fn demonstration_rows(
     let mut actions = Vec::new();
     for (row, &first) in step.starts.iter().enumerate() {
         let opens_episode = replay.episode(first).start == first;
-        for i in 0..t {
+        for (i, successor) in has_successor[row].iter().enumerate() {
             let index = first + i;
-            if index < labels.len() && has_successor[row][i] > 0.5 && (i > 0 || opens_episode) {
+            if index < labels.len() && *successor > 0.5 && (i > 0 || opens_episode) {
                 rows.push((row * t + i) as u32);
                 actions.extend_from_slice(&labels[index]);
             }
