@@ -47,6 +47,10 @@ cargo clippy --workspace --all-targets -- -D warnings
 step "cargo test"
 tests cargo test --workspace
 
+step "the agent recipe end to end at smoke size (scripts/train-agent.sh --smoke)"
+rm -rf target/train-agent-smoke
+scripts/train-agent.sh --smoke --out target/train-agent-smoke --export target/train-agent-smoke/export
+
 step "release build of dynadreamer-core for wasm32"
 cargo build --release -p dynadreamer-core --target wasm32-unknown-unknown
 
