@@ -49,7 +49,17 @@ pub struct DemoBench {
     pub theta_rel_err_start: [f64; 7],
     pub combination_rel_err_start: [f64; 4],
     pub episodes_at_5s: usize,
+    /// Each episode's ticks and how it ended (`running` where the tick budget or
+    /// `episode_ticks` cut it).
+    pub episode_ticks: Vec<usize>,
+    pub episode_ends: Vec<String>,
+    /// Episodes that kept their lane for 20 s: 200 ticks without an out-of-lane or collision
+    /// end, or an arrival sooner.
+    pub lane_kept_20s: usize,
 }
+
+/// Ticks in 20 s at the simulator's 10 Hz.
+const TICKS_20S: usize = 200;
 
 /// |θ̂ − θ*| / θ* per parameter and per identifiable combination (or sums of them).
 #[derive(Clone, Copy, Debug, Default)]
@@ -98,6 +108,10 @@ pub struct DemoRun {
     /// 5 s over many episodes (default: each runs to its end).
     #[arg(long)]
     pub episode_ticks: Option<usize>,
+    /// Run this many episodes, each to its end (or `episode_ticks`), instead of `ticks`
+    /// ticks: the lane-keeping count then covers whole episodes.
+    #[arg(long)]
+    pub episodes: Option<usize>,
 }
 
 /// `ticks` ticks of `vehicle` on `scenario` (a new episode whenever one ends or reaches
@@ -111,6 +125,7 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
         seed,
         driver,
         episode_ticks,
+        episodes: episode_count,
     } = *run;
     let start = Instant::now();
     let clock = move || start.elapsed().as_secs_f64() * 1e3;
@@ -124,8 +139,13 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
     // Summed over the episodes that reach 5 s: errors at 5 s and at their first tick.
     let (mut at_5s_sum, mut start_sum, mut at_5s) =
         (ThetaErrors::default(), ThetaErrors::default(), 0usize);
+    let (mut episode_lengths, mut episode_ends) = (Vec::new(), Vec::new());
     let t0 = clock();
-    while done < ticks {
+    let more = |done: usize, episodes: usize| match episode_count {
+        Some(n) => episodes < n,
+        None => done < ticks,
+    };
+    while more(done, episodes) {
         let mut session = Session::new(
             models.take().expect("models return after each episode"),
             scenario,
@@ -138,7 +158,10 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
         episodes += 1;
         let mut this_episode = 0;
         let mut first = None;
-        while done < ticks && episode_ticks.is_none_or(|cut| this_episode < cut) {
+        let mut end = None;
+        while (episode_count.is_some() || done < ticks)
+            && episode_ticks.is_none_or(|cut| this_episode < cut)
+        {
             let t = session.tick()?;
             done += 1;
             this_episode += 1;
@@ -152,16 +175,24 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
                 }
             }
             if t.end.is_some() {
+                end = t.end;
                 break;
             }
         }
+        episode_lengths.push(this_episode);
+        episode_ends.push(end.map_or("running".to_string(), |e| format!("{e:?}").to_lowercase()));
         models = Some(session.into_models());
     }
+    let lane_kept_20s = episode_lengths
+        .iter()
+        .zip(&episode_ends)
+        .filter(|(&n, end)| n >= TICKS_20S || end.as_str() == "arrival")
+        .count();
     let seconds = (clock() - t0) / 1e3;
-    let n = ticks as f64;
+    let n = done as f64;
     Ok(DemoBench {
         driver: chosen,
-        ticks,
+        ticks: done,
         horizon,
         ticks_per_sec: n / seconds,
         mean: sum.scaled(1.0 / n),
@@ -171,5 +202,8 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
         theta_rel_err_start: start_sum.theta.map(|e| e / at_5s as f64),
         combination_rel_err_start: start_sum.combination.map(|e| e / at_5s as f64),
         episodes_at_5s: at_5s,
+        episode_ticks: episode_lengths,
+        episode_ends,
+        lane_kept_20s,
     })
 }

@@ -639,6 +639,10 @@ fn main() -> Result<()> {
                     percentages(&Theta::COMBINATION_NAMES, &r.combination_rel_err_start),
                     percentages(&Theta::COMBINATION_NAMES, &r.combination_rel_err_5s)
                 );
+                println!(
+                    "  kept its lane for 20 s (200 ticks, or arrived sooner) in {} of {} episodes",
+                    r.lane_kept_20s, r.episodes
+                );
             }
         }
         Command::Bench {

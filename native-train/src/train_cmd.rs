@@ -182,7 +182,7 @@ impl TrainConfig {
                 // Updates start once a warm-up episode is a sequence (24 steps) long, and the
                 // smoke tests need them before step 128. Urban episodes of random actions last
                 // 9-65 steps; the first 128 steps of seeds 1-5 hold one that long, and seed 0 has
-                // held none since session 8's map change (its longest: 22).
+                // held none since the urban map gained its border junctions (its longest: 22).
                 seed: 1,
                 env_steps: 160,
                 warmup_steps: 96,

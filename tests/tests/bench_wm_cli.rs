@@ -120,6 +120,7 @@ fn bench_demo_cuts_episodes_and_names_its_driver() {
         seed: 3,
         driver,
         episode_ticks: Some(6),
+        episodes: None,
     };
     let r = bench_demo(&weights, &run(Some(DriverChoice::Expert))).unwrap();
     assert_eq!(r.driver, DriverChoice::Expert);
@@ -146,5 +147,26 @@ fn bench_demo_cuts_episodes_and_names_its_driver() {
         "{:?} at 5 s against {:?} at the start",
         r.combination_rel_err_5s,
         r.combination_rel_err_start
+    );
+    assert_eq!((r.episode_ticks.clone(), r.lane_kept_20s), (vec![51], 0));
+    assert_eq!(r.episode_ends, ["running"], "cut by the tick budget");
+    // Whole episodes: the expert keeps the bus in its lane in both, to their ends.
+    let whole = DemoRun {
+        episodes: Some(2),
+        episode_ticks: None,
+        ..run(Some(DriverChoice::Expert))
+    };
+    let r = bench_demo(&weights, &whole).unwrap();
+    assert_eq!(r.episodes, 2);
+    assert_eq!(r.ticks, r.episode_ticks.iter().sum::<usize>());
+    assert!(
+        r.episode_ends.iter().all(|e| e != "running"),
+        "{:?}",
+        r.episode_ends
+    );
+    assert_eq!(
+        r.lane_kept_20s, 2,
+        "{:?} {:?}",
+        r.episode_ticks, r.episode_ends
     );
 }
