@@ -606,3 +606,39 @@ fn the_scaled_pool_drives_scaled_vehicles_deterministically() {
         first.1
     );
 }
+
+/// The expert's advice (`Expert::advise`, DAgger's labels) is its action, and leaves the
+/// traffic's record of the ego's junction grant as the driver left it: an expert that drives
+/// takes grants at junctions, an adviser whose advice is followed takes none.
+#[test]
+fn expert_advice_leaves_the_traffic_alone() {
+    let options = ResetOptions::default();
+    let grants = |advise: bool| {
+        let mut env = DrivingEnv::new(EnvConfig::new(Scenario::Urban)).unwrap();
+        env.reset(3, &options).unwrap();
+        let mut expert = Expert::new();
+        let mut granted_steps = 0;
+        let mut first_action = None;
+        loop {
+            let action = if advise {
+                expert.advise(&mut env)
+            } else {
+                expert.act(&mut env)
+            };
+            first_action.get_or_insert(action);
+            granted_steps += usize::from(env.world().unwrap().traffic.ego_grant.is_some());
+            let step = env.step_action(action).unwrap();
+            if step.terminated || step.truncated {
+                return (granted_steps, step.info.step, first_action.unwrap());
+            }
+        }
+    };
+    let (driving, steps, first) = grants(false);
+    let (advising, _, first_advice) = grants(true);
+    assert!(
+        driving > 0,
+        "the expert holds a grant on {driving} of {steps} steps"
+    );
+    assert_eq!(advising, 0);
+    assert_eq!(first_advice, first, "the same action from the same state");
+}

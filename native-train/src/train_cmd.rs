@@ -124,6 +124,12 @@ pub struct DemonstrationConfig {
     /// demonstration steps, decaying linearly to 0 over `cloning_decay_updates` updates.
     pub cloning_weight: f64,
     pub cloning_decay_updates: usize,
+    /// DAgger (Ross et al., 2011), as "Learning by Cheating" (Chen et al., CoRL 2019) trains
+    /// its sensorimotor driver: the expert also labels every step the agent drives (its advice
+    /// leaves the traffic as it was, `Expert::advise`), so the cloning term covers the states
+    /// the agent reaches, not only the expert's. A further deviation; off unless set.
+    #[serde(default)]
+    pub relabel: bool,
 }
 
 impl DemonstrationConfig {
@@ -136,6 +142,7 @@ impl DemonstrationConfig {
             pretrain_updates: 2_000,
             cloning_weight: 1.0,
             cloning_decay_updates: 2_000,
+            relabel: false,
         }
     }
 
@@ -363,7 +370,7 @@ struct Modules<'a> {
     agent: &'a Agent,
     ego: Option<&'a Trainer>,
     replay: &'a Dataset,
-    /// The expert's action at each demonstration step (the replay's first steps).
+    /// The expert's action at each labelled step: the replay's first steps.
     demonstration_labels: &'a [[f32; 2]],
 }
 
@@ -538,6 +545,9 @@ pub fn train(
             dc.cloning_weight
         );
     }
+    if dc.relabel && dc.cloning_weight <= 0.0 {
+        bail!("run.demonstrations.relabel needs a cloning_weight above 0 to use its labels");
+    }
     if !(dc.noise >= 0.0 && dc.noise.is_finite() && dc.cloning_weight >= 0.0) {
         bail!(
             "run.demonstrations: noise {} and cloning_weight {} must be finite and ≥ 0",
@@ -711,6 +721,15 @@ pub fn train(
     let mut driver = Driver::new(config.wm.width, &device)?;
     let mut episode_return = 0.0f64;
     let mut state = info.ego.to_array().map(|x| x as f32);
+    if dc.relabel && demo_labels.len() < replay.len() {
+        bail!(
+            "run.demonstrations.relabel: the replay holds {} steps, only the first {} with the \
+             expert's labels (relabel from the start, or from a checkpoint taken before the \
+             agent drove)",
+            replay.len(),
+            demo_labels.len()
+        );
+    }
     let mut demo_episode = dc.steps > first_step;
     let mut expert = Expert::new();
     let demo_keep = (-dynadreamer_core::sim::chassis::STEP_DT / DEMONSTRATION_NOISE_TIME).exp();
@@ -795,6 +814,10 @@ pub fn train(
                 noise[1].clamp(-1.0, 1.0) as f32,
             ]
         } else {
+            if dc.relabel {
+                let a = expert.advise(&mut env);
+                demo_labels.push([a.acc() as f32, a.steer() as f32]);
+            }
             let model = ego.as_ref().map(|t| &t.model);
             let pilot = Pilot {
                 wm: &wm,
@@ -825,7 +848,7 @@ pub fn train(
                 &info.vehicle,
                 scenario.name(),
             );
-            if demo_episode {
+            if demo_episode || dc.relabel {
                 // The terminal step's action is padding, never cloned.
                 demo_labels.push([0.0; 2]);
             }
@@ -851,8 +874,9 @@ pub fn train(
             driver = Driver::new(config.wm.width, &device)?;
             episode_return = 0.0;
             demo_episode = dc.steps > step + 1;
+            expert = Expert::new();
             if demo_episode {
-                (expert, noise) = (Expert::new(), [0.0; 2]);
+                noise = [0.0; 2];
                 demo_sigma = dc.noise * rng.random::<f64>();
             }
         }

@@ -656,3 +656,75 @@ fn demonstrations_seed_the_replay_pretrain_and_clone() {
     assert!(err.contains("run.demonstrations"), "{err}");
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// DAgger's relabelling: with `run.demonstrations.relabel` the expert labels the agent's own
+/// steps too, so every replay step has a label; a run whose agent drove without labels cannot
+/// switch it on (its labels would not line up with the replay).
+#[test]
+fn relabelling_labels_every_step_the_agent_drives() {
+    let root = std::env::temp_dir().join(format!("dd-relabel-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let sets = |relabel: bool| -> Vec<String> {
+        vec![
+            "run.env_steps=600".into(),
+            "run.demonstrations.steps=100".into(),
+            "run.demonstrations.pretrain_updates=4".into(),
+            "run.demonstrations.cloning_weight=1.0".into(),
+            "run.demonstrations.cloning_decay_updates=100".into(),
+            format!("run.demonstrations.relabel={relabel}"),
+        ]
+    };
+    let smoke = TrainConfig::preset("smoke").unwrap();
+    let labelled = |dir: &std::path::Path| {
+        let checkpoint = dir.join("checkpoint");
+        let replay = dynadreamer_core::egodyn::data::Dataset::from_safetensors(
+            &std::fs::read(checkpoint.join("replay.safetensors")).unwrap(),
+        )
+        .unwrap();
+        let labels = candle_core::safetensors::load(
+            checkpoint.join("demonstrations.safetensors"),
+            &candle_core::Device::Cpu,
+        )
+        .unwrap();
+        (
+            labels["labels"].dim(0).unwrap(),
+            replay.len(),
+            replay.episodes[0].len,
+        )
+    };
+    let relabelled = root.join("relabel");
+    train(
+        &smoke.with_overrides(&sets(true)).unwrap(),
+        &relabelled,
+        false,
+        |_, _| {},
+    )
+    .unwrap();
+    let (labels, steps, demo) = labelled(&relabelled);
+    assert!(steps > demo + 20, "the agent drove {} steps", steps - demo);
+    assert_eq!(labels, steps, "every step labelled");
+    let plain = root.join("plain");
+    train(
+        &smoke.with_overrides(&sets(false)).unwrap(),
+        &plain,
+        false,
+        |_, _| {},
+    )
+    .unwrap();
+    let (labels, steps, demo) = labelled(&plain);
+    assert!(
+        labels == demo && steps > demo,
+        "{labels} labels, {steps} steps, {demo} demonstrated"
+    );
+    let switched = smoke
+        .with_overrides(&sets(true))
+        .unwrap()
+        .with_overrides(&["run.env_steps=700".into()])
+        .unwrap();
+    let err = format!(
+        "{:#}",
+        train(&switched, &plain, true, |_, _| {}).unwrap_err()
+    );
+    assert!(err.contains("run.demonstrations.relabel"), "{err}");
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -80,6 +80,23 @@ impl Expert {
         }
     }
 
+    /// The action the expert would take in the current state of `env` while someone else
+    /// drives (a label, as DAgger asks for): the traffic's record of the ego's junction grant
+    /// and wait is left as it was, so the advice does not change how the traffic treats the
+    /// car. The expert's own state (its grant, the steering it last advised) advances as if it
+    /// drove.
+    pub fn advise(&mut self, env: &mut DrivingEnv) -> Action {
+        let record = env
+            .world()
+            .map(|w| (w.traffic.ego_grant, w.traffic.ego_waiting));
+        let action = self.act(env);
+        if let Some((grant, waiting)) = record {
+            env.set_ego_grant(grant);
+            env.set_ego_waiting(waiting);
+        }
+        action
+    }
+
     /// The action for the current state of `env` (which must be running). Updates the
     /// traffic's record of the ego's junction grant.
     pub fn act(&mut self, env: &mut DrivingEnv) -> Action {
