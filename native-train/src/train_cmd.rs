@@ -121,9 +121,13 @@ pub struct DemonstrationConfig {
     pub pretrain_updates: usize,
     /// Weight of the behaviour-cloning loss −log π(a_expert | z_t, h_{t−1}): one actor step
     /// per pretraining update, then a term of the online actor loss on the batch's
-    /// demonstration steps, decaying linearly to 0 over `cloning_decay_updates` updates.
+    /// demonstration steps, decaying linearly to `cloning_final_weight` over
+    /// `cloning_decay_updates` updates.
     pub cloning_weight: f64,
     pub cloning_decay_updates: usize,
+    /// The online cloning weight once the decay is over (configs written before it read 0).
+    #[serde(default)]
+    pub cloning_final_weight: f64,
     /// DAgger (Ross et al., 2011), as "Learning by Cheating" (Chen et al., CoRL 2019) trains
     /// its sensorimotor driver: the expert also labels every step the agent drives (its advice
     /// leaves the traffic as it was, `Expert::advise`), so the cloning term covers the states
@@ -142,16 +146,18 @@ impl DemonstrationConfig {
             pretrain_updates: 2_000,
             cloning_weight: 1.0,
             cloning_decay_updates: 2_000,
+            cloning_final_weight: 0.0,
             relabel: false,
         }
     }
 
     /// The behaviour-cloning weight of online update `update` (counted from 0).
     pub fn cloning_weight_at(&self, update: usize) -> f64 {
-        if self.cloning_decay_updates == 0 {
-            return 0.0;
-        }
-        self.cloning_weight * (1.0 - update as f64 / self.cloning_decay_updates as f64).max(0.0)
+        let left = match self.cloning_decay_updates {
+            0 => 0.0,
+            n => (1.0 - update as f64 / n as f64).max(0.0),
+        };
+        self.cloning_final_weight + (self.cloning_weight - self.cloning_final_weight) * left
     }
 }
 
@@ -538,7 +544,9 @@ pub fn train(
         );
     }
     let dc = &rc.demonstrations;
-    if dc.steps == 0 && (dc.pretrain_updates > 0 || dc.cloning_weight > 0.0) {
+    if dc.steps == 0
+        && (dc.pretrain_updates > 0 || dc.cloning_weight > 0.0 || dc.cloning_final_weight > 0.0)
+    {
         bail!(
             "run.demonstrations: pretrain_updates {} and cloning_weight {} need demonstrations              (run.demonstrations.steps is 0)",
             dc.pretrain_updates,
@@ -548,11 +556,14 @@ pub fn train(
     if dc.relabel && dc.cloning_weight <= 0.0 {
         bail!("run.demonstrations.relabel needs a cloning_weight above 0 to use its labels");
     }
-    if !(dc.noise >= 0.0 && dc.noise.is_finite() && dc.cloning_weight >= 0.0) {
+    let finite = |x: f64| x >= 0.0 && x.is_finite();
+    if !(finite(dc.noise) && finite(dc.cloning_weight) && finite(dc.cloning_final_weight)) {
         bail!(
-            "run.demonstrations: noise {} and cloning_weight {} must be finite and ≥ 0",
+            "run.demonstrations: noise {}, cloning_weight {} and cloning_final_weight {} must be \
+             finite and ≥ 0",
             dc.noise,
-            dc.cloning_weight
+            dc.cloning_weight,
+            dc.cloning_final_weight
         );
     }
     if rc.imagination_repeats == 0 {

@@ -728,3 +728,29 @@ fn relabelling_labels_every_step_the_agent_drives() {
     assert!(err.contains("run.demonstrations.relabel"), "{err}");
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// The online cloning weight falls linearly from `cloning_weight` to `cloning_final_weight`
+/// over `cloning_decay_updates` updates, then stays; without a decay it is the final weight.
+#[test]
+fn cloning_weight_decays_to_its_final_value() {
+    use dynadreamer_train::train_cmd::DemonstrationConfig;
+    let c = DemonstrationConfig {
+        steps: 100,
+        cloning_weight: 1.0,
+        cloning_decay_updates: 4,
+        cloning_final_weight: 0.2,
+        ..DemonstrationConfig::default()
+    };
+    let at: Vec<f64> = [0, 1, 2, 4, 10].map(|u| c.cloning_weight_at(u)).to_vec();
+    let expected = [1.0, 0.8, 0.6, 0.2, 0.2];
+    assert!(
+        at.iter().zip(expected).all(|(a, e)| (a - e).abs() < 1e-12),
+        "{at:?}"
+    );
+    let constant = DemonstrationConfig {
+        cloning_decay_updates: 0,
+        ..c
+    };
+    assert_eq!(constant.cloning_weight_at(0), 0.2);
+    assert_eq!(DemonstrationConfig::cpu().cloning_weight_at(2_000), 0.0);
+}
