@@ -3,7 +3,9 @@
 //!   (`core::agent::perfect`), so a failure there is the actor-critic's, the reward's or the
 //!   action space's, not the world model's;
 //! - `noise`: the expert with i.i.d. steering noise, to see how much exploration the road
-//!   forgives.
+//!   forgives;
+//! - `clone`: the recipe's behaviour cloning on privileged features instead of the world
+//!   model's [z, h], so a gap between the two is the representation's.
 
 use std::io::Write;
 use std::path::Path;
@@ -330,5 +332,130 @@ pub fn probe_cmd(weights: &Path, episodes: usize, steer_sigma: f64) -> Result<Pr
         test_frames,
         steer_sigma,
         rows,
+    })
+}
+
+/// What `diag clone` reports: an actor behaviour-cloned on privileged features from
+/// expert-plus-noise demonstrations (the `cpu` recipe's demonstrations, without a world model),
+/// and the expert on the same evaluation episodes.
+#[derive(Clone, Debug, Serialize)]
+pub struct CloneReport {
+    pub demonstration_steps: usize,
+    pub demonstration_episodes: usize,
+    /// Largest σ of the Ornstein-Uhlenbeck noise; each episode draws its own from [0, this].
+    pub noise: f64,
+    pub updates: usize,
+    pub batch: usize,
+    pub traffic_vehicles: usize,
+    /// Mean cloning loss −log π(a_expert | s) over the last 100 updates.
+    pub final_loss: f32,
+    pub cloned: DriveOutcomes,
+    pub expert: DriveOutcomes,
+    pub seconds: f64,
+}
+
+/// Clones the expert onto the actor from the privileged features of `steps` demonstration
+/// steps (urban, training pool, `traffic` or none) with `updates` steps of `batch` samples,
+/// then drives the cloned actor's mean action on `episodes` evaluation episodes. If this
+/// drives and the world model's cloned actor does not, the fault is in [z, h].
+pub fn clone_cmd(
+    steps: usize,
+    noise: f64,
+    updates: usize,
+    batch: usize,
+    episodes: usize,
+    traffic: bool,
+) -> Result<CloneReport> {
+    use candle_core::{Device, Tensor};
+    use dynadreamer_core::agent::perfect::{privileged_features, FEATURES};
+    use dynadreamer_core::agent::{Agent, Demonstrations};
+    use rand::Rng;
+    if !(noise.is_finite() && noise >= 0.0) || steps == 0 || batch == 0 {
+        bail!("diag clone: --noise {noise} must be finite and ≥ 0, --steps and --batch above 0");
+    }
+    let t0 = Instant::now();
+    let mut config = EnvConfig::new(Scenario::Urban);
+    config.render = false;
+    if !traffic {
+        config.traffic.vehicles = 0;
+    }
+    let traffic_vehicles = config.traffic.vehicles;
+    let mut env = DrivingEnv::new(config)?;
+    let options = ResetOptions::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(0xc10e);
+    let keep = (-dynadreamer_core::sim::chassis::STEP_DT / 0.25).exp();
+    let drive = (1.0 - keep * keep).sqrt();
+    let (mut features, mut labels) = (Vec::<[f32; FEATURES]>::new(), Vec::<[f32; 2]>::new());
+    let mut demonstration_episodes = 0u64;
+    while features.len() < steps {
+        env.reset(demonstration_episodes, &options)?;
+        demonstration_episodes += 1;
+        let sigma = noise * rng.random::<f64>();
+        let mut expert = Expert::new();
+        let mut drift = [0.0f64; 2];
+        loop {
+            let state = privileged_features(&env).expect("running after reset");
+            let a = expert.act(&mut env);
+            for d in &mut drift {
+                *d = keep * *d + drive * sigma * standard_normal(&mut rng);
+            }
+            features.push(state);
+            labels.push([a.acc() as f32, a.steer() as f32]);
+            let step = env.step([
+                (a.acc() + drift[0]).clamp(-1.0, 1.0),
+                (a.steer() + drift[1]).clamp(-1.0, 1.0),
+            ])?;
+            if step.info.end.is_some() {
+                break;
+            }
+        }
+    }
+    let device = Device::Cpu;
+    let agent_config = crate::train_cmd::TrainConfig::preset("cpu")?.agent;
+    let mut agent = Agent::new(
+        dynadreamer_core::nn::Params::seeded(0, &device),
+        agent_config,
+        FEATURES,
+    )?;
+    let mut recent = std::collections::VecDeque::new();
+    for _ in 0..updates {
+        let rows: Vec<usize> = (0..batch)
+            .map(|_| rng.random_range(0..features.len()))
+            .collect();
+        let x: Vec<f32> = rows.iter().flat_map(|&i| features[i]).collect();
+        let y: Vec<f32> = rows.iter().flat_map(|&i| labels[i]).collect();
+        let loss = agent.clone_step(&Demonstrations {
+            features: &Tensor::from_vec(x, (batch, FEATURES), &device)?,
+            actions: &Tensor::from_vec(y, (batch, 2), &device)?,
+            weight: 1.0,
+        })?;
+        recent.push_back(loss);
+        if recent.len() > 100 {
+            recent.pop_front();
+        }
+    }
+    let final_loss = recent.iter().sum::<f32>() / recent.len().max(1) as f32;
+    let seeds = || (0..episodes as u64).map(|i| EVAL_SEED + i);
+    let mut actor_rng = ChaCha8Rng::seed_from_u64(0);
+    let cloned = drive_episodes(&mut env, seeds(), &options, |_, f| {
+        let s = Tensor::from_slice(f, (1, FEATURES), &device)?;
+        let a = agent
+            .actor()
+            .act(&s, &mut actor_rng, false)?
+            .to_vec2::<f32>()?;
+        Ok([a[0][0] as f64, a[0][1] as f64])
+    })?;
+    let expert = drive_episodes(&mut env, seeds(), &options, noisy_expert(0.0, 0))?;
+    Ok(CloneReport {
+        demonstration_steps: features.len(),
+        demonstration_episodes: demonstration_episodes as usize,
+        noise,
+        updates,
+        batch,
+        traffic_vehicles,
+        final_loss,
+        cloned,
+        expert,
+        seconds: t0.elapsed().as_secs_f64(),
     })
 }

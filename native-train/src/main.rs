@@ -185,6 +185,25 @@ enum DiagCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Behaviour cloning of the expert on privileged features (no world model): does the
+    /// recipe's cloning drive when the state is known exactly?
+    Clone {
+        /// Demonstration env steps (urban, training pool).
+        #[arg(long, default_value_t = 10_000)]
+        steps: usize,
+        /// Largest σ of the demonstrations' Ornstein-Uhlenbeck noise.
+        #[arg(long, default_value_t = 0.3)]
+        noise: f64,
+        #[arg(long, default_value_t = 2_000)]
+        updates: usize,
+        #[arg(long, default_value_t = 96)]
+        batch: usize,
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        /// Without the urban traffic.
+        #[arg(long)]
+        no_traffic: bool,
+    },
     /// The expert with i.i.d. steering noise: its out-of-lane rate per σ.
     Noise {
         /// urban | highway
@@ -733,6 +752,20 @@ fn main() -> Result<()> {
                     );
                 }
             }
+        }
+        Command::Diag {
+            what:
+                DiagCommand::Clone {
+                    steps,
+                    noise,
+                    updates,
+                    batch,
+                    episodes,
+                    no_traffic,
+                },
+        } => {
+            let r = diag_cmd::clone_cmd(steps, noise, updates, batch, episodes, !no_traffic)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::Diag {
             what:

@@ -1,5 +1,5 @@
 //! `dynadreamer diag`: the perfect-model diagnostic writes its run folder and names bad
-//! settings; the noise diagnostic refuses a bad σ.
+//! settings; the noise diagnostic refuses a bad σ; the cloning diagnostic runs at toy size.
 
 use dynadreamer_core::sim::env::Scenario;
 use dynadreamer_train::diag_cmd::{noise_cmd, perfect_model_cmd};
@@ -62,5 +62,33 @@ fn noise_refuses_a_negative_or_non_finite_sigma() {
             .unwrap_err()
             .to_string();
         assert!(err.contains("--sigma"), "{err}");
+    }
+}
+
+/// `diag clone` at toy size: the demonstrations reach the asked length, the cloning loss is
+/// reported, the expert drives the evaluation episodes to their end, and bad settings are named.
+#[test]
+fn clone_diagnostic_clones_the_expert_and_names_bad_settings() {
+    use dynadreamer_train::diag_cmd::clone_cmd;
+    let r = clone_cmd(300, 0.3, 30, 32, 2, false).unwrap();
+    assert!(
+        r.demonstration_steps >= 300 && r.demonstration_episodes >= 1,
+        "{r:?}"
+    );
+    assert_eq!(
+        (r.traffic_vehicles, r.cloned.episodes, r.expert.episodes),
+        (0, 2, 2)
+    );
+    assert!(r.final_loss.is_finite());
+    assert!(
+        r.expert.arrival > 0.99,
+        "the expert arrives without traffic: {:?}",
+        r.expert
+    );
+    for (steps, noise, batch) in [(0, 0.3, 8), (10, -1.0, 8), (10, f64::NAN, 8), (10, 0.3, 0)] {
+        let err = clone_cmd(steps, noise, 1, batch, 1, false)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("diag clone"), "{err}");
     }
 }
