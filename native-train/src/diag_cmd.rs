@@ -383,8 +383,6 @@ pub fn clone_cmd(
     let mut env = DrivingEnv::new(config)?;
     let options = ResetOptions::default();
     let mut rng = ChaCha8Rng::seed_from_u64(0xc10e);
-    let keep = (-dynadreamer_core::sim::chassis::STEP_DT / 0.25).exp();
-    let drive = (1.0 - keep * keep).sqrt();
     let (mut features, mut labels) = (Vec::<[f32; FEATURES]>::new(), Vec::<[f32; 2]>::new());
     let mut demonstration_episodes = 0u64;
     while features.len() < steps {
@@ -396,9 +394,7 @@ pub fn clone_cmd(
         loop {
             let state = privileged_features(&env).expect("running after reset");
             let a = expert.act(&mut env);
-            for d in &mut drift {
-                *d = keep * *d + drive * sigma * standard_normal(&mut rng);
-            }
+            crate::train_cmd::demonstration_noise_step(&mut drift, sigma, &mut rng);
             features.push(state);
             labels.push([a.acc() as f32, a.steer() as f32]);
             let step = env.step([

@@ -36,6 +36,17 @@ const PRETRAIN_CHECKPOINT_EVERY: usize = 250;
 /// Correlation time (s) of the demonstrations' noise, as `egodyn collect` uses.
 const DEMONSTRATION_NOISE_TIME: f64 = 0.25;
 
+/// One 0.1 s step of the demonstrations' Ornstein-Uhlenbeck noise on [throttle, steering]
+/// (stationary σ `sigma`, correlation time [`DEMONSTRATION_NOISE_TIME`]); `diag clone` draws
+/// its demonstrations with the same noise.
+pub(crate) fn demonstration_noise_step(drift: &mut [f64; 2], sigma: f64, rng: &mut ChaCha8Rng) {
+    let keep = (-dynadreamer_core::sim::chassis::STEP_DT / DEMONSTRATION_NOISE_TIME).exp();
+    let drive = (1.0 - keep * keep).sqrt();
+    for d in drift {
+        *d = keep * *d + drive * sigma * standard_normal(rng);
+    }
+}
+
 /// Everything a training run is: the loop's schedule and the three modules' configs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -743,7 +754,6 @@ pub fn train(
     }
     let mut demo_episode = dc.steps > first_step;
     let mut expert = Expert::new();
-    let demo_keep = (-dynadreamer_core::sim::chassis::STEP_DT / DEMONSTRATION_NOISE_TIME).exp();
     let mut demo_sigma = 0.0;
     if demo_episode {
         noise = [0.0; 2];
@@ -765,9 +775,10 @@ pub fn train(
                     (&mut rng, &mut wm_rng),
                     &device,
                 )?;
-                let cloning = match dc.cloning_weight > 0.0 {
-                    true => demonstration_rows(&wm_step, &demo_labels, &replay, &device)?,
-                    false => None,
+                let cloning = if dc.cloning_weight > 0.0 {
+                    demonstration_rows(&wm_step, &demo_labels, &replay, &device)?
+                } else {
+                    None
                 };
                 let cloning = cloning
                     .map(|(features, actions)| {
@@ -807,10 +818,7 @@ pub fn train(
         let action: [f32; 2] = if demo_episode {
             let a = expert.act(&mut env);
             let label = [a.acc() as f32, a.steer() as f32];
-            let drive = (1.0 - demo_keep * demo_keep).sqrt();
-            for n in &mut noise {
-                *n = demo_keep * *n + drive * demo_sigma * standard_normal(&mut rng);
-            }
+            demonstration_noise_step(&mut noise, demo_sigma, &mut rng);
             demo_labels.push(label);
             [
                 (a.acc() + noise[0]).clamp(-1.0, 1.0) as f32,
@@ -1013,9 +1021,10 @@ pub fn train(
                 })
             };
             let weight = dc.cloning_weight_at(updates);
-            let cloned = match weight > 0.0 {
-                true => demonstration_rows(&wm_step, &demo_labels, &replay, &device)?,
-                false => None,
+            let cloned = if weight > 0.0 {
+                demonstration_rows(&wm_step, &demo_labels, &replay, &device)?
+            } else {
+                None
             };
             let demos = cloned.as_ref().map(|(features, actions)| Demonstrations {
                 features,
