@@ -71,7 +71,7 @@ pub fn seeded_weights(card: &ModelCard, seed: u64) -> Result<Weights> {
     let wm = Params::seeded(seed, &device);
     WorldModel::new(&wm, card.wm.clone())?;
     let agent = Params::seeded(seed + 1, &device);
-    let inputs = card.wm.tokenizer.latent() + card.wm.width;
+    let inputs = card.wm.actor_inputs();
     crate::agent::Agent::new(agent.clone(), card.agent.clone(), inputs)?;
     let egodyn = match &card.egodyn {
         Some(config) => {
@@ -127,7 +127,7 @@ impl Models {
             &Params::loaded(load(wm, "world-model")?, &device),
             card.wm.clone(),
         )?;
-        let inputs = card.wm.tokenizer.latent() + card.wm.width;
+        let inputs = card.wm.actor_inputs();
         let a = &card.agent;
         let actor = match actor {
             Some(bytes) => Some(Actor::new(

@@ -1191,3 +1191,72 @@ fn collection_noise_scaled_to_zero_is_the_expert_alone() {
         .any(|(a, b)| a != b);
     assert!(differs, "the default noise moves the actions");
 }
+
+#[test]
+fn privileged_rows_stay_aligned_with_the_steps_through_trim_append_and_files() {
+    use dynadreamer_core::egodyn::data::Dataset;
+    use dynadreamer_core::sim::task::EndEvent;
+    let theta = VehicleInstance::nominal(&fleet::vehicle("Model3").unwrap()).theta();
+    // Episodes of 3, 4 and 5 states; row k of the privileged state is [k, k + 0.5, 0, …].
+    let record = |data: &mut Dataset, labelled: bool, offset: usize| {
+        let mut k = offset;
+        for len in [3usize, 4, 5] {
+            for _ in 0..len - 1 {
+                data.record_step([k as f32; 6], [0.1, 0.2], 1.0, &[]);
+                if labelled {
+                    data.record_privileged(std::array::from_fn(|j| k as f32 + 0.5 * j as f32));
+                }
+                k += 1;
+            }
+            data.end_episode(
+                [k as f32; 6],
+                &[],
+                EndEvent::OutOfLane,
+                &theta,
+                "Model3",
+                "urban",
+            );
+            if labelled {
+                data.record_privileged(std::array::from_fn(|j| k as f32 + 0.5 * j as f32));
+            }
+            k += 1;
+        }
+    };
+    let mut data = Dataset::with_frames(0);
+    record(&mut data, true, 0);
+    assert!(data.has_privileged());
+    assert_eq!(data.privileged.len(), 12);
+    // Dropping the first episode drops its rows: step 0 is now state 3, row 3.
+    data.trim(10);
+    assert_eq!(data.len(), 9);
+    assert_eq!(data.states[0][0], 3.0);
+    assert_eq!(data.privileged[0][0], 3.0);
+    assert_eq!(data.privileged[8][1], 11.5);
+    let mut more = Dataset::with_frames(0);
+    record(&mut more, true, 100);
+    data.append(more);
+    assert!(data.has_privileged());
+    assert_eq!(data.privileged[9][0], 100.0);
+    let back = Dataset::from_safetensors(&data.to_safetensors().unwrap()).unwrap();
+    assert_eq!(back.privileged, data.privileged);
+    assert!(back.has_privileged());
+    // A replay begun without the rows (an older checkpoint) stays without, never misaligned.
+    let mut old = Dataset::with_frames(0);
+    record(&mut old, false, 0);
+    record(&mut old, true, 50);
+    assert!(old.privileged.is_empty() && !old.has_privileged());
+    let old_back = Dataset::from_safetensors(&old.to_safetensors().unwrap()).unwrap();
+    assert!(old_back.privileged.is_empty());
+    // A file whose rows do not match its steps is refused, naming the tensor.
+    let bytes = data.to_safetensors().unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let mut tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
+    let short = tensors["privileged"].narrow(0, 0, 5).unwrap();
+    tensors.insert("privileged".into(), short);
+    let broken = safetensors::serialize(tensors.iter(), meta.metadata().clone()).unwrap();
+    let err = Dataset::from_safetensors(&broken)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("`privileged`"), "{err}");
+}

@@ -458,7 +458,32 @@ fn wm_batch(
         frame_mask,
         transition_mask,
         psi,
+        privileged: None,
     }
+}
+
+/// Privileged targets (B, T, 8) that the frames determine: each channel's mean brightness and
+/// contrasts between them, so that a head on [z_t, h_{t−1}] can learn them.
+fn privileged_targets(batch: &dynadreamer_core::wm::model::WmBatch) -> Tensor {
+    let (b, t, _, _, _) = batch.images.dims5().unwrap();
+    let means = batch.images.mean(4).unwrap().mean(3).unwrap(); // (B, T, 3)
+    let v = means.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let rows: Vec<f32> = v
+        .chunks(3)
+        .flat_map(|m| {
+            [
+                m[0] - 0.5,
+                m[1] - 0.5,
+                m[2] - 0.5,
+                m[0] - m[1],
+                m[1] - m[2],
+                m[2] - m[0],
+                0.1 * (m[0] + m[1]),
+                0.05 * m[2],
+            ]
+        })
+        .collect();
+    Tensor::from_vec(rows, (b, t, 8), &Device::Cpu).unwrap()
 }
 
 #[test]
@@ -737,18 +762,26 @@ fn scramble_tail(
         frame_mask: batch.frame_mask.clone(),
         transition_mask: batch.transition_mask.clone(),
         psi: batch.psi.as_ref().map(|p| replace(p, &p.neg().unwrap())),
+        privileged: batch
+            .privileged
+            .as_ref()
+            .map(|p| replace(p, &p.affine(-1.0, 0.3).unwrap())),
     }
 }
 
 #[test]
 fn padding_after_an_episode_end_is_masked_out_of_every_world_model_loss() {
     use dynadreamer_core::wm::model::{WmConfig, WorldModel};
-    let config = WmConfig::smoke();
+    let config = WmConfig {
+        privileged_weight: 1.0,
+        ..WmConfig::smoke()
+    };
     let (b, t) = (config.batch, config.seq_len);
     let params = Params::seeded(9, &Device::Cpu);
     let wm = WorldModel::new(&params, config.clone()).unwrap();
     let psi = randn(&[b, t, config.context], 32);
     let mut batch = wm_batch(&config, Some(psi));
+    batch.privileged = Some(privileged_targets(&batch));
     // A few updates first, so that no zero-initialised head reads the same for any target.
     let mut opt = dynadreamer_core::optim::Adam::new(params.vars().into_values(), 1e-2).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(2);
@@ -775,6 +808,7 @@ fn padding_after_an_episode_end_is_masked_out_of_every_world_model_loss() {
             &l.dynamics,
             &l.representation,
             &l.kl,
+            &l.privileged,
         ]
         .iter()
         .map(|x| x.to_scalar::<f32>().unwrap())
@@ -805,6 +839,7 @@ fn padding_after_an_episode_end_is_masked_out_of_every_world_model_loss() {
         "dynamics",
         "rep",
         "kl",
+        "privileged",
     ]
     .iter()
     .zip(masked.iter().zip(&after))
@@ -831,6 +866,7 @@ fn padding_after_an_episode_end_is_masked_out_of_every_world_model_loss() {
         (1, "reward"),
         (2, "continuation"),
         (5, "kl"),
+        (6, "privileged"),
     ] {
         let (x, y) = (before[i], changed[i]);
         assert!(
@@ -838,4 +874,118 @@ fn padding_after_an_episode_end_is_masked_out_of_every_world_model_loss() {
             "{name}: {x} vs {y}"
         );
     }
+}
+
+#[test]
+fn privileged_head_learns_its_targets_and_leaves_the_rest_of_the_model_as_it_was() {
+    use dynadreamer_core::wm::model::{WmConfig, WorldModel};
+    let plain = WmConfig::smoke();
+    let config = WmConfig {
+        privileged_weight: 1.0,
+        ..plain.clone()
+    };
+    let (b, t) = (config.batch, config.seq_len);
+    let mut batch = wm_batch(&config, Some(randn(&[b, t, config.context], 33)));
+    batch.privileged = Some(privileged_targets(&batch));
+    // The head is made last: every other parameter starts as it would without it, so the
+    // paper's losses come out the same, and the head's own term is the only addition.
+    let with_head = WorldModel::new(&Params::seeded(4, &Device::Cpu), config.clone()).unwrap();
+    let without = WorldModel::new(&Params::seeded(4, &Device::Cpu), plain).unwrap();
+    let a = with_head
+        .losses(&batch, &mut ChaCha8Rng::seed_from_u64(5))
+        .unwrap();
+    let c = without
+        .losses(&batch, &mut ChaCha8Rng::seed_from_u64(5))
+        .unwrap();
+    let scalar = |x: &Tensor| x.to_scalar::<f32>().unwrap();
+    for (name, x, y) in [
+        ("reconstruction", &a.reconstruction, &c.reconstruction),
+        ("reward", &a.reward, &c.reward),
+        ("continuation", &a.continuation, &c.continuation),
+        ("kl", &a.kl, &c.kl),
+    ] {
+        assert_eq!(scalar(x), scalar(y), "{name}");
+    }
+    assert_eq!(scalar(&c.privileged), 0.0);
+    let extra = scalar(&a.total) - scalar(&c.total);
+    assert!(
+        (extra - scalar(&a.privileged)).abs() <= 1e-4 * extra.abs().max(1.0),
+        "total grows by {extra}, the privileged term is {}",
+        scalar(&a.privileged)
+    );
+    // A batch without targets is refused, naming the setting that needs them.
+    let mut unlabelled = batch.clone();
+    unlabelled.privileged = None;
+    let err = with_head
+        .losses(&unlabelled, &mut ChaCha8Rng::seed_from_u64(5))
+        .err()
+        .expect("no targets")
+        .to_string();
+    assert!(err.contains("privileged_weight"), "{err}");
+    // Training on the batch fits the targets.
+    let params = Params::seeded(6, &Device::Cpu);
+    let wm = WorldModel::new(&params, config.clone()).unwrap();
+    let mut opt = dynadreamer_core::optim::Adam::new(params.vars().into_values(), 3e-3).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let mut first = None;
+    let mut last = 0.0;
+    for _ in 0..STEPS {
+        let l = wm.losses(&batch, &mut rng).unwrap();
+        last = scalar(&l.privileged);
+        first.get_or_insert(last);
+        opt.step(&l.total.backward().unwrap()).unwrap();
+    }
+    let first = first.unwrap();
+    eprintln!("privileged {first} → {last}");
+    assert!(last < 0.3 * first, "privileged {first} → {last}");
+    // The head reads the actor's input [z_t, h_{t−1}].
+    let (latent, width) = (config.tokenizer.latent(), config.width);
+    let z = randn(&[3, latent], 8);
+    let h = randn(&[3, width], 9);
+    let features = Tensor::cat(&[&z, &h], 1).unwrap();
+    let read = wm.privileged(&features).expect("has a head").unwrap();
+    assert_eq!(read.dims(), &[3, 8]);
+    // Without `actor_reads_privileged` the actor reads [z, h]; with it, the head's reading in
+    // units of its precision follows.
+    assert_eq!(
+        max_abs_diff(&wm.actor_features(&z, &h).unwrap(), &features),
+        0.0
+    );
+    assert_eq!(config.actor_inputs(), latent + width);
+    let reading = WmConfig {
+        actor_reads_privileged: true,
+        ..config.clone()
+    };
+    let reader = WorldModel::new(&params, reading.clone()).unwrap();
+    let extended = reader.actor_features(&z, &h).unwrap();
+    assert_eq!(extended.dims(), &[3, reading.actor_inputs()]);
+    assert_eq!(reading.actor_inputs(), latent + width + 8);
+    let precision =
+        Tensor::new(&dynadreamer_core::sim::privileged::PRECISION, &Device::Cpu).unwrap();
+    let expected = reader
+        .privileged(&features)
+        .unwrap()
+        .unwrap()
+        .broadcast_div(&precision)
+        .unwrap();
+    assert!(max_abs_diff(&extended.narrow(1, latent + width, 8).unwrap(), &expected) < 1e-6);
+    assert_eq!(
+        max_abs_diff(&extended.narrow(1, 0, latent + width).unwrap(), &features),
+        0.0
+    );
+    // Reading a head that is not there is refused, naming both settings.
+    let err = WorldModel::new(
+        &Params::seeded(1, &Device::Cpu),
+        WmConfig {
+            actor_reads_privileged: true,
+            ..WmConfig::smoke()
+        },
+    )
+    .err()
+    .expect("no head")
+    .to_string();
+    assert!(
+        err.contains("actor_reads_privileged") && err.contains("privileged_weight"),
+        "{err}"
+    );
 }

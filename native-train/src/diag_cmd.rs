@@ -179,7 +179,8 @@ pub fn noise_cmd(scenario: Scenario, sigmas: &[f64], episodes: usize) -> Result<
 /// One row of `diag probe`: a ridge probe from one set of inputs to one quantity.
 #[derive(Clone, Debug, Serialize)]
 pub struct ProbeRow {
-    /// `[z, h]` (what the actor reads) or `z`.
+    /// `[z, h]` (what the actor reads), `z`, or `privileged head` (the world model's own head
+    /// on [z, h], where it has one: no fit, so λ is 0).
     pub inputs: String,
     pub target: String,
     /// RMSE of the probe on the held-out episodes' frames, in the target's unit.
@@ -228,21 +229,32 @@ pub fn probe_cmd(weights: &Path, episodes: usize, steer_sigma: f64) -> Result<Pr
     let config = EnvConfig::new(Scenario::Urban).with_bev_size(card.wm.tokenizer.image);
     let mut env = DrivingEnv::new(config)?;
     let (latent, width) = (card.wm.tokenizer.latent(), card.wm.width);
-    // Frames of each episode: [z, h] rows and the targets.
+    // Frames of each episode: [z, h] rows and the targets; the privileged head's reading of
+    // the targets, where the world model has one.
     let mut frames: Vec<(Vec<f32>, Vec<f32>)> = Vec::new();
+    let mut head_reads: Vec<Vec<f32>> = Vec::new();
+    let scales = [
+        env.config.max_lateral_deviation as f32,
+        1.0,
+        env.config.reward.v_des as f32,
+    ];
     let mut wm_rng = ChaCha8Rng::seed_from_u64(1);
     let mut rng = ChaCha8Rng::seed_from_u64(steer_sigma.to_bits() ^ 7);
     for e in 0..episodes {
         let (mut obs, mut info) = env.reset(EVAL_SEED + e as u64, &ResetOptions::default())?;
         let mut driver = Driver::new(width, &candle_core::Device::Cpu)?;
         let mut expert = Expert::new();
-        let (mut xs, mut ys) = (Vec::new(), Vec::new());
+        let (mut xs, mut ys, mut reads) = (Vec::new(), Vec::new(), Vec::new());
         loop {
             let state = info.ego.to_array().map(|x| x as f32);
             let psi = pilot.identify(&mut driver, state)?;
             let seen = pilot.encode(psi, &obs.bev, &mut wm_rng)?;
-            xs.extend(seen.z.flatten_all()?.to_vec1::<f32>()?);
-            xs.extend(driver.hidden().flatten_all()?.to_vec1::<f32>()?);
+            let features = candle_core::Tensor::cat(&[&seen.z, driver.hidden()], 1)?;
+            if let Some(read) = models.wm.privileged(&features) {
+                let read = read?.flatten_all()?.to_vec1::<f32>()?;
+                reads.extend((0..3).map(|k| read[k] * scales[k]));
+            }
+            xs.extend(features.flatten_all()?.to_vec1::<f32>()?);
             ys.extend([
                 info.lateral_deviation as f32,
                 info.heading_error as f32,
@@ -261,6 +273,7 @@ pub fn probe_cmd(weights: &Path, episodes: usize, steer_sigma: f64) -> Result<Pr
             }
         }
         frames.push((xs, ys));
+        head_reads.push(reads);
     }
     let test_from = episodes - episodes / 4;
     let val_from = test_from - (test_from / 5).max(1);
@@ -322,6 +335,27 @@ pub fn probe_cmd(weights: &Path, episodes: usize, steer_sigma: f64) -> Result<Pr
                 rmse: probe.rmse(&test_x, &test_y)[k],
                 mean_rmse,
                 lambda: lambdas[best],
+            });
+        }
+    }
+    if head_reads.iter().all(|r| !r.is_empty()) {
+        let test = test_from..episodes;
+        for k in 0..3 {
+            let (mut squared, mut n) = (0.0f64, 0usize);
+            // The [z, h] probe's row of the same target: the same held-out frames.
+            let mean_rmse = rows[k].mean_rmse;
+            for e in test.clone() {
+                for (read, truth) in head_reads[e].chunks(3).zip(frames[e].1.chunks(3)) {
+                    squared += (read[k] as f64 - truth[k] as f64).powi(2);
+                    n += 1;
+                }
+            }
+            rows.push(ProbeRow {
+                inputs: "privileged head".into(),
+                target: PROBE_TARGETS[k].into(),
+                rmse: (squared / n.max(1) as f64).sqrt(),
+                mean_rmse,
+                lambda: 0.0,
             });
         }
     }

@@ -155,7 +155,7 @@ pub fn load_run(run: &Path) -> Result<TrainedRun> {
         ))
     };
     let wm = WorldModel::new(&load("wm.safetensors")?, config.wm.clone())?;
-    let inputs = config.wm.tokenizer.latent() + config.wm.width;
+    let inputs = config.wm.actor_inputs();
     let agent = Agent::from_loaded(load("agent.safetensors")?, config.agent.clone(), inputs)?;
     let ego = match state.egodyn {
         Some((ego_config, ..)) => {

@@ -21,6 +21,7 @@ use dynadreamer_core::nn::Params;
 use dynadreamer_core::optim::{clip_scale, grad_norm, Adam};
 use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario, VehicleChoice};
 use dynadreamer_core::sim::expert::Expert;
+use dynadreamer_core::sim::privileged::privileged_features;
 use dynadreamer_core::util::standard_normal;
 use dynadreamer_core::wm::model::{ContextInput, WarmUp, WmBatch, WmConfig, WmLosses, WorldModel};
 use rand::{Rng, SeedableRng};
@@ -577,6 +578,10 @@ pub fn train(
             dc.cloning_final_weight
         );
     }
+    let pw = config.wm.privileged_weight;
+    if !(pw >= 0.0 && pw.is_finite()) {
+        bail!("wm.privileged_weight {pw} must be finite and ≥ 0");
+    }
     if rc.imagination_repeats == 0 {
         bail!("run.imagination_repeats must be at least 1");
     }
@@ -609,7 +614,7 @@ pub fn train(
     let wm = WorldModel::new(&wm_params, config.wm.clone())?;
     let wm_vars: Vec<_> = wm_params.vars().into_values().collect();
     let mut wm_opt = Adam::new(wm_vars.clone(), config.wm.learning_rate)?;
-    let inputs = config.wm.tokenizer.latent() + config.wm.width;
+    let inputs = config.wm.actor_inputs();
     let mut agent = Agent::new(
         Params::seeded(rc.seed ^ 0xa6e7, &device),
         config.agent.clone(),
@@ -655,6 +660,14 @@ pub fn train(
         agent.normaliser = s.normaliser.clone();
         agent.updates = s.agent_updates;
         replay = r.replay;
+        if config.wm.privileged_weight > 0.0 && !replay.has_privileged() {
+            bail!(
+                "wm.privileged_weight is {} but the checkpoint's replay in {} holds no privileged \
+                 state (it was recorded before the replay logged it): start a new run",
+                config.wm.privileged_weight,
+                out.display()
+            );
+        }
         demo_labels = r.demonstration_labels;
         pretrain_updates = s.pretrain_updates;
         if let (Some((ego_config, ego_updates, ego_rng, ego_step)), Some(bytes)) =
@@ -776,7 +789,7 @@ pub fn train(
                     &device,
                 )?;
                 let cloning = if dc.cloning_weight > 0.0 {
-                    demonstration_rows(&wm_step, &demo_labels, &replay, &device)?
+                    demonstration_rows(&wm, &wm_step, &demo_labels, &replay, &device)?
                 } else {
                     None
                 };
@@ -798,7 +811,7 @@ pub fn train(
                         "{}",
                         serde_json::json!({
                             "env_steps": step, "pretrain_updates": pretrain_updates,
-                            "wm": wm_metrics(l, wm_step.grad_norm)?,
+                            "wm": wm_metrics(l, wm_step.grad_norm, config.wm.privileged_weight > 0.0)?,
                             "egodyn": wm_step.ego,
                             "behaviour_cloning": cloning,
                         })
@@ -852,8 +865,10 @@ pub fn train(
                 &mut actor_rng,
             )?
         };
+        let here = privileged_features(&env).context("the episode has not been reset")?;
         let result = env.step([action[0] as f64, action[1] as f64])?;
         replay.record_step(state, action, result.reward as f32, &obs.bev);
+        replay.record_privileged(here);
         episode_return += result.reward;
         driver.previous_action = action;
         obs = result.obs;
@@ -866,6 +881,9 @@ pub fn train(
                 &info.theta,
                 &info.vehicle,
                 scenario.name(),
+            );
+            replay.record_privileged(
+                privileged_features(&env).context("the episode has not been reset")?,
             );
             if demo_episode || dc.relabel {
                 // The terminal step's action is padding, never cloned.
@@ -1022,7 +1040,7 @@ pub fn train(
             };
             let weight = dc.cloning_weight_at(updates);
             let cloned = if weight > 0.0 {
-                demonstration_rows(&wm_step, &demo_labels, &replay, &device)?
+                demonstration_rows(&wm, &wm_step, &demo_labels, &replay, &device)?
             } else {
                 None
             };
@@ -1042,7 +1060,7 @@ pub fn train(
                     "{}",
                     serde_json::json!({
                         "env_steps": step + 1, "updates": updates,
-                        "wm": wm_metrics(l, wm_norm)?,
+                        "wm": wm_metrics(l, wm_norm, config.wm.privileged_weight > 0.0)?,
                         "egodyn": ego_losses,
                         "behaviour_cloning_weight": weight,
                         "agent": agent_losses,
@@ -1074,14 +1092,19 @@ pub fn train(
 }
 
 /// A world-model update's losses as a metrics line reports them.
-fn wm_metrics(l: &WmLosses, grad_norm: f64) -> Result<serde_json::Value> {
+/// The world-model losses of a log line; `privileged` only for a model with that head.
+fn wm_metrics(l: &WmLosses, grad_norm: f64, privileged: bool) -> Result<serde_json::Value> {
     let scalar = |t: &Tensor| t.to_scalar::<f32>();
-    Ok(serde_json::json!({
+    let mut line = serde_json::json!({
         "total": scalar(&l.total)?, "reconstruction": scalar(&l.reconstruction)?,
         "reward": scalar(&l.reward)?, "continuation": scalar(&l.continuation)?,
         "dynamics": scalar(&l.dynamics)?, "representation": scalar(&l.representation)?,
         "kl": scalar(&l.kl)?, "grad_norm": grad_norm,
-    }))
+    });
+    if privileged {
+        line["privileged"] = scalar(&l.privileged)?.into();
+    }
+    Ok(line)
 }
 
 /// One world-model update (and, for an identifier trained online, one ego-dynamics update).
@@ -1154,11 +1177,12 @@ fn world_model_step(
     })
 }
 
-/// The actor's features [z_t, h_{t−1}] (N, F) and the expert's actions (N, 2) at the batch's
-/// demonstration steps (replay steps below `labels.len()`) that have a successor; a
-/// sequence's first step counts only where it starts its episode (there h_{−1} = 0 is right).
-/// None when the batch holds no such step.
+/// The actor's features (`WorldModel::actor_features` of z_t, h_{t−1}; N, F) and the expert's
+/// actions (N, 2) at the batch's demonstration steps (replay steps below `labels.len()`) that
+/// have a successor; a sequence's first step counts only where it starts its episode (there
+/// h_{−1} = 0 is right). None when the batch holds no such step.
 fn demonstration_rows(
+    wm: &WorldModel,
     step: &WmStep,
     labels: &[[f32; 2]],
     replay: &Dataset,
@@ -1167,7 +1191,7 @@ fn demonstration_rows(
     let f32 = candle_core::DType::F32;
     let z = step.losses.latents.to_dtype(f32)?;
     let h = step.losses.hidden.to_dtype(f32)?;
-    let (b, t, latent) = z.dims3()?;
+    let (b, t, _) = z.dims3()?;
     let width = h.dim(2)?;
     let has_successor = step.batch.transition_mask.to_vec2::<f32>()?;
     let mut rows = Vec::new();
@@ -1192,7 +1216,8 @@ fn demonstration_rows(
         ],
         1,
     )?;
-    let features = Tensor::cat(&[z, previous], 2)?.reshape((b * t, latent + width))?;
+    let features = wm.actor_features(&z, &previous)?;
+    let features = features.reshape((b * t, features.dim(2)?))?;
     let n = rows.len();
     let index = Tensor::from_vec(rows, n, device)?;
     Ok(Some((

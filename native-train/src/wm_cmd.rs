@@ -7,6 +7,7 @@ use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 use dynadreamer_core::nn::{Kernels, Params};
 use dynadreamer_core::optim::{clip_scale, grad_norm, Adam};
+use dynadreamer_core::sim::privileged::FEATURES;
 use dynadreamer_core::wm::model::{ContextInput, WarmUp, WmBatch, WmConfig, WorldModel};
 use rand::Rng;
 use rand::SeedableRng;
@@ -218,6 +219,7 @@ fn time_update(config: &WmConfig, kernels: Kernels, updates: usize) -> Result<(W
         frame_mask,
         transition_mask,
         psi: Some(psi),
+        privileged: None,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     // Forward phases, backward, optimiser: seconds summed over the timed updates.
@@ -432,6 +434,19 @@ impl<'a> SequenceSampler<'a> {
                 transition_mask.push(f32::from(u8::from(i < last)));
             }
         }
+        let privileged = if d.has_privileged() {
+            let mut rows = Vec::with_capacity(b * t * FEATURES);
+            for &start in starts {
+                let ep = d.episode(start);
+                let last = ep.start + ep.len - 1;
+                for i in start..start + t {
+                    rows.extend_from_slice(&d.privileged[i.min(last)]);
+                }
+            }
+            Some(Tensor::from_vec(rows, (b, t, FEATURES), device)?)
+        } else {
+            None
+        };
         let images = Tensor::from_vec(pixels, (b, t, s, s, 3), device)?
             .permute((0, 1, 4, 2, 3))?
             .contiguous()?;
@@ -465,6 +480,7 @@ impl<'a> SequenceSampler<'a> {
             frame_mask: Tensor::from_vec(frame_mask, (b, t), device)?,
             transition_mask: Tensor::from_vec(transition_mask, (b, t), device)?,
             psi,
+            privileged,
         })
     }
 

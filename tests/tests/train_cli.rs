@@ -632,6 +632,8 @@ fn demonstrations_seed_the_replay_pretrain_and_clone() {
     )
     .unwrap();
     assert_eq!(labels["labels"].dims(), [replay.len(), 2]);
+    // And one privileged row per step: the world model's auxiliary targets, were they asked for.
+    assert!(replay.has_privileged(), "{} rows", replay.privileged.len());
     assert!(lines(&resumed)
         .iter()
         .all(|l| l.get("pretrain_updates").is_none()));
@@ -654,6 +656,51 @@ fn demonstrations_seed_the_replay_pretrain_and_clone() {
         train(&bad, &root.join("bad"), false, |_, _| {}).unwrap_err()
     );
     assert!(err.contains("run.demonstrations"), "{err}");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+/// With `wm.privileged_weight` the world model regresses the replay's privileged state from
+/// [z_t, h_{t−1}]: the term is logged by name and falls over the pretraining updates.
+#[test]
+fn privileged_targets_train_the_world_model_from_the_replay() {
+    let root = std::env::temp_dir().join(format!("dd-privileged-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let config = TrainConfig::preset("smoke")
+        .unwrap()
+        .with_overrides(&[
+            // Pretraining waits for the end of the first (the expert's) episode.
+            "run.env_steps=400".into(),
+            "run.demonstrations.steps=100".into(),
+            "run.demonstrations.pretrain_updates=40".into(),
+            "run.demonstrations.cloning_weight=1.0".into(),
+            "wm.privileged_weight=1.0".into(),
+        ])
+        .unwrap();
+    train(&config, &root, false, |_, _| {}).unwrap();
+    let privileged: Vec<f64> = std::fs::read_to_string(root.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|l| l.get("pretrain_updates").is_some())
+        .map(|l| l["wm"]["privileged"].as_f64().unwrap())
+        .collect();
+    assert_eq!(privileged.len(), 40);
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    // Measured: 74 over the first ten updates, about 25 over the last ten.
+    assert!(
+        mean(&privileged[30..]) < 0.6 * mean(&privileged[..10]),
+        "privileged loss {:.1} -> {:.1}",
+        mean(&privileged[..10]),
+        mean(&privileged[30..])
+    );
+    let bad = config
+        .with_overrides(&["wm.privileged_weight=-1.0".into()])
+        .unwrap();
+    let err = format!(
+        "{:#}",
+        train(&bad, &root.join("bad"), false, |_, _| {}).unwrap_err()
+    );
+    assert!(err.contains("wm.privileged_weight"), "{err}");
     let _ = std::fs::remove_dir_all(&root);
 }
 

@@ -269,7 +269,7 @@ impl Agent {
             horizon,
             wm_rng,
             |h, z| {
-                let features = Tensor::cat(&[z, h], 1)?;
+                let features = wm.actor_features(z, h)?;
                 let sample = self.actor.dist(&features)?.sample(actor_rng)?;
                 samples.push(sample.clone());
                 clip_action(&sample)
@@ -278,12 +278,9 @@ impl Agent {
         )?;
         let mut features = Vec::with_capacity(horizon + 1);
         for (z, h) in imagined.latents.iter().zip(&imagined.hidden) {
-            features.push(Tensor::cat(&[z, h], 1)?);
+            features.push(wm.actor_features(z, h)?);
         }
-        features.push(Tensor::cat(
-            &[&imagined.final_latent, &imagined.final_hidden],
-            1,
-        )?);
+        features.push(wm.actor_features(&imagined.final_latent, &imagined.final_hidden)?);
         Ok(Rollout {
             features,
             samples,

@@ -24,61 +24,17 @@ use serde::{Deserialize, Serialize};
 use super::actor::clip_action;
 use super::{Agent, AgentConfig, AgentLosses, Rollout};
 use crate::nn::Params;
-use crate::sim::chassis::wrap_angle;
 use crate::sim::env::{
     DrivingEnv, EnvConfig, EnvError, MapAssets, ResetOptions, Scenario, WorldState,
 };
-use crate::sim::task::{EndEvent, WAYPOINT_SPACING};
+pub use crate::sim::privileged::{privileged_features, route_curvature, CURVATURE_AHEAD, FEATURES};
+use crate::sim::task::EndEvent;
 
-/// Number of privileged features.
-pub const FEATURES: usize = 8;
-/// Distances ahead along the route (m) at which the features read its curvature.
-pub const CURVATURE_AHEAD: [f64; 3] = [10.0, 20.0, 30.0];
-/// Half-width (waypoints) of the heading difference a curvature is read from (±2.4 m).
-const CURVATURE_HALF_WINDOW: usize = 3;
 /// Seeds of evaluation episodes start here, far from any training episode's.
 pub const EVAL_SEED: u64 = 1 << 40;
 
 fn env_err(e: EnvError) -> candle_core::Error {
     candle_core::Error::Msg(format!("perfect model: {e}"))
-}
-
-/// Route curvature (1/m, positive to the left) around `distance` m ahead of waypoint `index`;
-/// 0 past the route's end.
-pub fn route_curvature(world: &WorldState, index: usize, distance: f64) -> f64 {
-    let wps = &world.route.waypoints;
-    let centre = index + (distance / WAYPOINT_SPACING).round() as usize;
-    let (lo, hi) = (
-        centre.saturating_sub(CURVATURE_HALF_WINDOW),
-        centre + CURVATURE_HALF_WINDOW,
-    );
-    if hi >= wps.len() || lo >= hi {
-        return 0.0;
-    }
-    wrap_angle(wps[hi].heading - wps[lo].heading) / ((hi - lo) as f64 * WAYPOINT_SPACING)
-}
-
-/// The privileged state of a running `env`, each feature of order 1: lateral deviation / 2.5 m
-/// (the out-of-lane limit), heading error (rad), speed / v_des, yaw rate (rad/s), curvature
-/// × 10 m at [`CURVATURE_AHEAD`], road-wheel angle / δ_max. None before `reset`.
-pub fn privileged_features(env: &DrivingEnv) -> Option<[f32; FEATURES]> {
-    let (chassis, world) = (env.chassis()?, env.world()?);
-    let rs = world.route_state;
-    let s = &chassis.state;
-    let curvature = CURVATURE_AHEAD.map(|d| 10.0 * route_curvature(world, rs.index, d));
-    Some(
-        [
-            rs.lateral_deviation / env.config.max_lateral_deviation,
-            rs.heading_error,
-            chassis.ego().speed() / env.config.reward.v_des,
-            s.yaw_rate,
-            curvature[0],
-            curvature[1],
-            curvature[2],
-            s.steer_angle / chassis.vehicle().delta_max,
-        ]
-        .map(|x| x as f32),
-    )
 }
 
 /// The diagnostic's schedule. The actor-critic's own settings are an [`AgentConfig`].

@@ -98,7 +98,7 @@ impl Pilot<'_> {
                 "pilot: no actor weights to choose an action".into(),
             ));
         };
-        let features = Tensor::cat(&[&seen.z, &driver.hidden], 1)?;
+        let features = self.wm.actor_features(&seen.z, &driver.hidden)?;
         let a = actor.act(&features, actor_rng, explore)?.to_vec2::<f32>()?;
         Ok([a[0][0], a[0][1]])
     }
@@ -131,7 +131,7 @@ impl Pilot<'_> {
             Outcomes::Skip,
             rng,
             |h, z| match self.actor {
-                Some(actor) => Ok(actor.dist(&Tensor::cat(&[z, h], 1)?)?.mean.detach()),
+                Some(actor) => Ok(actor.dist(&self.wm.actor_features(z, h)?)?.mean.detach()),
                 None => Tensor::from_slice(&held, (1, 2), h.device()),
             },
             |p, _a, _alive| Ok(p.clone()),

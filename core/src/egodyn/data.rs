@@ -14,6 +14,7 @@ use super::loss::Batch;
 use super::{ACTION_DIM, STATE_DIM, THETA_DIM};
 use crate::sim::env::{DrivingEnv, EnvConfig, EnvError, ResetOptions, Scenario, VehicleChoice};
 use crate::sim::expert::Expert;
+use crate::sim::privileged::FEATURES;
 use crate::sim::task::EndEvent;
 use crate::util::standard_normal as normal;
 
@@ -41,6 +42,10 @@ pub struct Dataset {
     pub valid: Vec<u8>,
     pub frame_size: usize,
     pub frames: Vec<u8>,
+    /// The privileged state at each step ([`privileged_features`](crate::sim::privileged)), the
+    /// world model's auxiliary targets; empty when the recorder did not log it. Either empty or
+    /// one row per step ([`Dataset::has_privileged`]).
+    pub privileged: Vec<[f32; FEATURES]>,
     pub episodes: Vec<EpisodeInfo>,
     episode_of: Vec<u32>,
     /// Bumped whenever the set of closed episodes changes (a sampler's cue to re-index).
@@ -220,6 +225,21 @@ impl Dataset {
         }
     }
 
+    /// Appends the privileged state of the step just recorded: call it after each
+    /// [`Dataset::record_step`], and right after [`Dataset::end_episode`] for the last state.
+    /// Kept only while every earlier step has its row, so that a replay begun without them (an
+    /// older checkpoint) stays without rather than misaligned.
+    pub fn record_privileged(&mut self, features: [f32; FEATURES]) {
+        if self.privileged.len() + 1 == self.states.len() {
+            self.privileged.push(features);
+        }
+    }
+
+    /// Every step has its privileged state.
+    pub fn has_privileged(&self) -> bool {
+        !self.states.is_empty() && self.privileged.len() == self.states.len()
+    }
+
     /// Closes the episode in progress with its last state and BEV and how it ended; only
     /// closed episodes are sampled.
     pub fn end_episode(
@@ -264,6 +284,8 @@ impl Dataset {
         self.actions.drain(..drop_steps);
         self.rewards.drain(..drop_steps);
         self.valid.drain(..drop_steps);
+        self.privileged
+            .drain(..drop_steps.min(self.privileged.len()));
         if self.frame_size > 0 {
             let frame = self.frame_size * self.frame_size * 3;
             self.frames.drain(..drop_steps * frame);
@@ -286,6 +308,7 @@ impl Dataset {
         self.actions.extend(other.actions);
         self.rewards.extend(other.rewards);
         self.valid.extend(other.valid);
+        self.privileged.extend(other.privileged);
         self.frames.extend(other.frames);
         self.episode_of
             .extend(other.episode_of.iter().map(|e| e + first));
@@ -326,7 +349,8 @@ impl Dataset {
 
     /// As safetensors bytes: tensors `state` (N, 6), `action` (N, 2), `reward` (N), `valid` (N),
     /// `episode` (E, 2) = (start, len), `theta` (E, 7), `terminated` (E), and `bev` (N, S, S, 3)
-    /// u8 when frames were recorded; vehicles and scenarios as metadata.
+    /// u8 when frames were recorded, `privileged` (N, 8) when every step has it; vehicles and
+    /// scenarios as metadata.
     /// Only closed episodes are written: an episode still being recorded is left out.
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
         let cpu = Device::Cpu;
@@ -373,6 +397,10 @@ impl Dataset {
                 Tensor::from_vec(self.frames[..n * s * s * 3].to_vec(), (n, s, s, 3), &cpu)?,
             ));
         }
+        if self.privileged.len() >= n && n > 0 {
+            let rows = self.privileged[..n].concat();
+            tensors.push(("privileged", Tensor::from_vec(rows, (n, FEATURES), &cpu)?));
+        }
         safetensors::serialize(tensors.iter().map(|(k, t)| (*k, t)), Some(metadata))
             .map_err(|e| data_error(e.to_string()))
     }
@@ -405,6 +433,23 @@ impl Dataset {
                 (h, bev.flatten_all()?.to_vec1::<u8>()?)
             }
             None => (0, Vec::new()),
+        };
+        let privileged = match tensors.get("privileged") {
+            Some(p) => {
+                if p.dims() != [state.len(), FEATURES] {
+                    return Err(data_error(format!(
+                        "`privileged` has shape {:?}, expected ({}, {FEATURES})",
+                        p.dims(),
+                        state.len()
+                    )));
+                }
+                p.to_dtype(DType::F32)?
+                    .to_vec2::<f32>()?
+                    .iter()
+                    .map(|r| std::array::from_fn(|k| r[k]))
+                    .collect()
+            }
+            None => Vec::new(),
         };
         let spans = get("episode")?.to_vec2::<i64>()?;
         let theta = get("theta")?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
@@ -473,6 +518,7 @@ impl Dataset {
             valid,
             frame_size,
             frames,
+            privileged,
             episodes,
             episode_of: Vec::new(),
             revision: episodes_len as u64,

@@ -7,6 +7,7 @@ pub mod expert;
 pub mod fleet;
 pub mod maneuver;
 pub mod maps;
+pub mod privileged;
 pub mod road;
 pub mod task;
 pub mod traffic;

@@ -3,6 +3,12 @@
 //! h_t for the prior of z_{t+1}, the reward r_t (symlog two-hot) and the continuation flag.
 //! ψ enters detached (stop-gradient): through AdaLN/PreMod for DynaDreamer, concatenated at the
 //! stem for `no-modulation`, not at all for `storm` and `vd-storm`.
+//!
+//! Optionally (`privileged_weight` > 0, a deviation listed in README "Design") a head on
+//! the actor's input [z_t, h_{t−1}] regresses the privileged state of step t (lateral
+//! deviation, heading error, speed, yaw rate, route curvature ahead, road-wheel angle), so that
+//! the representation the actor reads must hold where the lane is. Only training reads the
+//! targets; acting and imagining see the BEV and ψ as before.
 
 use candle_core::{DType, Result, Tensor, D};
 use rand_chacha::ChaCha8Rng;
@@ -14,6 +20,7 @@ use super::dist::{
 use super::tokenizer::{Tokenizer, TokenizerConfig};
 use super::transformer::{BlockKind, KvCache, Transformer, TransformerConfig};
 use crate::nn::{layer_norm, silu_with, Activation, Kernels, Linear, Mlp, Params};
+use crate::sim::privileged::{FEATURES, PRECISION};
 
 /// Which world model the same code builds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -71,6 +78,13 @@ pub struct WmConfig {
     pub beta_rep: f64,
     pub learning_rate: f64,
     pub reward_bins: usize,
+    /// Weight of the privileged-state regression from [z_t, h_{t−1}]; 0 (the paper): no head.
+    #[serde(default)]
+    pub privileged_weight: f64,
+    /// The actor and critic read the head's reading ŝ_t (in units of its precision, detached)
+    /// after [z_t, h_{t−1}]; needs `privileged_weight` > 0.
+    #[serde(default)]
+    pub actor_reads_privileged: bool,
 }
 
 impl WmConfig {
@@ -96,6 +110,8 @@ impl WmConfig {
             beta_rep: 0.1,
             learning_rate: 1e-4,
             reward_bins: 255,
+            privileged_weight: 0.0,
+            actor_reads_privileged: false,
         }
     }
 
@@ -139,6 +155,17 @@ impl WmConfig {
         }
     }
 
+    /// Width of the actor's and critic's input ([`WorldModel::actor_features`]).
+    pub fn actor_inputs(&self) -> usize {
+        self.tokenizer.latent()
+            + self.width
+            + if self.actor_reads_privileged {
+                FEATURES
+            } else {
+                0
+            }
+    }
+
     fn transformer(&self) -> TransformerConfig {
         TransformerConfig {
             layers: self.layers,
@@ -171,6 +198,9 @@ pub struct WmBatch {
     pub transition_mask: Tensor,
     /// ψ_t (B, T, |ψ|), already detached; ignored by `storm` and `vd-storm`.
     pub psi: Option<Tensor>,
+    /// The privileged state of each frame (B, T, 8), where the replay logged it: the targets of
+    /// the privileged head (required when the model has one).
+    pub privileged: Option<Tensor>,
 }
 
 impl WmBatch {
@@ -220,6 +250,8 @@ pub struct WmLosses {
     pub representation: Tensor,
     /// Mean KL(posterior ‖ prior) before free bits, for reporting.
     pub kl: Tensor,
+    /// Σ_k ((ŝ_k − s_k) / precision_k)² per frame, masked mean (0 without a privileged head).
+    pub privileged: Tensor,
     /// The posterior samples z (B, T, latent), detached: imagination contexts.
     pub latents: Tensor,
     /// h_t of each token (B, T, width), detached: with `latents`, the actor's features of the
@@ -236,12 +268,18 @@ pub struct WorldModel {
     prior_head: Linear,
     reward_head: Mlp,
     continue_head: Mlp,
+    privileged_head: Option<Mlp>,
     pub two_hot: TwoHot,
     kernels: Kernels,
 }
 
 impl WorldModel {
     pub fn new(p: &Params, config: WmConfig) -> Result<Self> {
+        if config.actor_reads_privileged && config.privileged_weight <= 0.0 {
+            return Err(candle_core::Error::Msg(
+                "world model: wm.actor_reads_privileged needs a privileged head (wm.privileged_weight > 0)".into(),
+            ));
+        }
         let latent = config.tokenizer.latent();
         let stem_inputs = latent
             + 2
@@ -264,6 +302,18 @@ impl WorldModel {
                 true,
             )?,
             continue_head: Mlp::new(&p.pp("continue_head"), &[d, d, 1], Activation::Silu, false)?,
+            // Made last, so that the other parameters draw the same initial values with or
+            // without it.
+            privileged_head: if config.privileged_weight > 0.0 {
+                Some(Mlp::new(
+                    &p.pp("privileged_head"),
+                    &[latent + d, d, FEATURES],
+                    Activation::Silu,
+                    true,
+                )?)
+            } else {
+                None
+            },
             two_hot: TwoHot::new(config.reward_bins, 20.0),
             kernels: p.kernels(),
             config,
@@ -339,6 +389,29 @@ impl WorldModel {
         Ok((reward, cont))
     }
 
+    /// The privileged state read from the actor's input [z_t, h_{t−1}] (…, latent + width) → (…, 8),
+    /// in the units of `sim::privileged`; None without a privileged head.
+    pub fn privileged(&self, features: &Tensor) -> Option<Result<Tensor>> {
+        self.privileged_head
+            .as_ref()
+            .map(|head| head.forward(features))
+    }
+
+    /// The actor's and critic's input from z_t (…, latent) and h_{t−1} (…, width): [z_t, h_{t−1}],
+    /// followed with `actor_reads_privileged` by the privileged head's reading of them divided
+    /// by the features' precision, detached (the agent's losses never train the world model).
+    pub fn actor_features(&self, z: &Tensor, h: &Tensor) -> Result<Tensor> {
+        let features = Tensor::cat(&[z, h], D::Minus1)?;
+        match (&self.privileged_head, self.config.actor_reads_privileged) {
+            (Some(head), true) => {
+                let precision = Tensor::new(&PRECISION, z.device())?.to_dtype(z.dtype())?;
+                let read = head.forward(&features)?.broadcast_div(&precision)?.detach();
+                Tensor::cat(&[features, read], D::Minus1)
+            }
+            _ => Ok(features),
+        }
+    }
+
     /// Eq. `eq:wm-loss` on a batch.
     pub fn losses(&self, batch: &WmBatch, rng: &mut ChaCha8Rng) -> Result<WmLosses> {
         self.losses_marked(batch, rng, |_| {})
@@ -398,6 +471,35 @@ impl WorldModel {
         let total = reconstruction.add(&reward)?.add(&continuation)?;
         let total = total.add(&dynamics.affine(self.config.beta_dyn, 0.0)?)?;
         let total = total.add(&representation.affine(self.config.beta_rep, 0.0)?)?;
+        let privileged = match &self.privileged_head {
+            None => Tensor::zeros((), DType::F32, h.device())?,
+            Some(head) => {
+                let target = batch.privileged.as_ref().ok_or_else(|| {
+                    candle_core::Error::Msg(
+                        "world model: wm.privileged_weight > 0 needs the replay's privileged state, and this batch has none".into(),
+                    )
+                })?;
+                let width = h.dim(2)?;
+                let previous = Tensor::cat(
+                    &[
+                        Tensor::zeros((b, 1, width), h.dtype(), h.device())?,
+                        h.narrow(1, 0, t - 1)?,
+                    ],
+                    1,
+                )?;
+                let features = Tensor::cat(&[&z, &previous], 2)?;
+                let precision = Tensor::new(&PRECISION, h.device())?;
+                let error = head
+                    .forward(&features)?
+                    .sub(&target.to_dtype(h.dtype())?)?
+                    .broadcast_div(&precision)?;
+                masked_mean(&error.sqr()?.sum(D::Minus1)?.flatten_all()?, &frame_mask)?
+            }
+        };
+        let total = match self.privileged_head {
+            Some(_) => total.add(&privileged.affine(self.config.privileged_weight, 0.0)?)?,
+            None => total,
+        };
         mark(WmPhase::Heads);
         Ok(WmLosses {
             total,
@@ -407,6 +509,7 @@ impl WorldModel {
             dynamics,
             representation,
             kl,
+            privileged,
             latents: z.detach(),
             hidden: h.detach(),
         })
