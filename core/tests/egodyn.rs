@@ -1247,6 +1247,10 @@ fn privileged_rows_stay_aligned_with_the_steps_through_trim_append_and_files() {
     assert!(old.privileged.is_empty() && !old.has_privileged());
     let old_back = Dataset::from_safetensors(&old.to_safetensors().unwrap()).unwrap();
     assert!(old_back.privileged.is_empty());
+    let mut labelled = Dataset::with_frames(0);
+    record(&mut labelled, true, 200);
+    old.append(labelled);
+    assert!(old.privileged.is_empty() && !old.has_privileged());
     // A file whose rows do not match its steps is refused, naming the tensor.
     let bytes = data.to_safetensors().unwrap();
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();

@@ -308,7 +308,10 @@ impl Dataset {
         self.actions.extend(other.actions);
         self.rewards.extend(other.rewards);
         self.valid.extend(other.valid);
-        self.privileged.extend(other.privileged);
+        // Rows only where both sides have one per step: never rows out of step.
+        if self.privileged.len() == offset {
+            self.privileged.extend(other.privileged);
+        }
         self.frames.extend(other.frames);
         self.episode_of
             .extend(other.episode_of.iter().map(|e| e + first));
