@@ -23,7 +23,9 @@ use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario, 
 use dynadreamer_core::sim::expert::Expert;
 use dynadreamer_core::sim::privileged::privileged_features;
 use dynadreamer_core::util::standard_normal;
-use dynadreamer_core::wm::model::{ContextInput, WarmUp, WmBatch, WmConfig, WmLosses, WorldModel};
+use dynadreamer_core::wm::model::{
+    previous_hidden, ContextInput, WarmUp, WmBatch, WmConfig, WmLosses, WorldModel,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -1192,7 +1194,6 @@ fn demonstration_rows(
     let z = step.losses.latents.to_dtype(f32)?;
     let h = step.losses.hidden.to_dtype(f32)?;
     let (b, t, _) = z.dims3()?;
-    let width = h.dim(2)?;
     let has_successor = step.batch.transition_mask.to_vec2::<f32>()?;
     let mut rows = Vec::new();
     let mut actions = Vec::new();
@@ -1209,14 +1210,7 @@ fn demonstration_rows(
     if rows.is_empty() {
         return Ok(None);
     }
-    let previous = Tensor::cat(
-        &[
-            Tensor::zeros((b, 1, width), f32, device)?,
-            h.narrow(1, 0, t - 1)?,
-        ],
-        1,
-    )?;
-    let features = wm.actor_features(&z, &previous)?;
+    let features = wm.actor_features(&z, &previous_hidden(&h)?)?;
     let features = features.reshape((b * t, features.dim(2)?))?;
     let n = rows.len();
     let index = Tensor::from_vec(rows, n, device)?;

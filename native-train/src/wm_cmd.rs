@@ -434,7 +434,8 @@ impl<'a> SequenceSampler<'a> {
                 transition_mask.push(f32::from(u8::from(i < last)));
             }
         }
-        let privileged = if d.has_privileged() {
+        // Only a model with a privileged head reads the targets.
+        let privileged = if config.privileged_weight > 0.0 && d.has_privileged() {
             let mut rows = Vec::with_capacity(b * t * FEATURES);
             for &start in starts {
                 let ep = d.episode(start);

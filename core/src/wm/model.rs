@@ -471,34 +471,25 @@ impl WorldModel {
         let total = reconstruction.add(&reward)?.add(&continuation)?;
         let total = total.add(&dynamics.affine(self.config.beta_dyn, 0.0)?)?;
         let total = total.add(&representation.affine(self.config.beta_rep, 0.0)?)?;
-        let privileged = match &self.privileged_head {
-            None => Tensor::zeros((), DType::F32, h.device())?,
+        let (privileged, total) = match &self.privileged_head {
+            None => (Tensor::zeros((), DType::F32, h.device())?, total),
             Some(head) => {
                 let target = batch.privileged.as_ref().ok_or_else(|| {
                     candle_core::Error::Msg(
                         "world model: wm.privileged_weight > 0 needs the replay's privileged state, and this batch has none".into(),
                     )
                 })?;
-                let width = h.dim(2)?;
-                let previous = Tensor::cat(
-                    &[
-                        Tensor::zeros((b, 1, width), h.dtype(), h.device())?,
-                        h.narrow(1, 0, t - 1)?,
-                    ],
-                    1,
-                )?;
-                let features = Tensor::cat(&[&z, &previous], 2)?;
+                let features = Tensor::cat(&[&z, &previous_hidden(&h)?], 2)?;
                 let precision = Tensor::new(&PRECISION, h.device())?;
                 let error = head
                     .forward(&features)?
                     .sub(&target.to_dtype(h.dtype())?)?
                     .broadcast_div(&precision)?;
-                masked_mean(&error.sqr()?.sum(D::Minus1)?.flatten_all()?, &frame_mask)?
+                let privileged =
+                    masked_mean(&error.sqr()?.sum(D::Minus1)?.flatten_all()?, &frame_mask)?;
+                let total = total.add(&privileged.affine(self.config.privileged_weight, 0.0)?)?;
+                (privileged, total)
             }
-        };
-        let total = match self.privileged_head {
-            Some(_) => total.add(&privileged.affine(self.config.privileged_weight, 0.0)?)?,
-            None => total,
         };
         mark(WmPhase::Heads);
         Ok(WmLosses {
@@ -514,6 +505,19 @@ impl WorldModel {
             hidden: h.detach(),
         })
     }
+}
+
+/// h_{t−1} of each step of sequences h (B, T, width): h shifted one step later, zeros before
+/// the first (the actor's h at a sequence's first step).
+pub fn previous_hidden(h: &Tensor) -> Result<Tensor> {
+    let (b, t, width) = h.dims3()?;
+    Tensor::cat(
+        &[
+            Tensor::zeros((b, 1, width), h.dtype(), h.device())?,
+            h.narrow(1, 0, t - 1)?,
+        ],
+        1,
+    )
 }
 
 /// The real warm-up context an imagination starts from: the context as frames
