@@ -5,7 +5,9 @@
 //! - [`egodyn`]: the ego-dynamics encoder-decoder (online chassis identification, neural ODE).
 //! - [`metrics`]: the evaluation metrics of the paper's protocol.
 //! - [`nn`]: seeded parameters and layers that keep their gradients on candle's CPU backend.
-//! - [`wm`]: the Transformer world model (in progress).
+//! - [`wm`]: the Transformer world model (tokenizer, AdaLN/RoPE/PreMod blocks, heads, imagination).
+//! - [`agent`]: the actor-critic, the perfect-model check and the pilot that acts in the world.
+//! - [`demo`]: the browser demo's episode loop, platform-agnostic.
 //! - [`util`]: seeded sampling and trajectory hashing shared by every module.
 
 pub mod agent;

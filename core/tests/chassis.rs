@@ -247,16 +247,16 @@ const GOLDEN_FINGERPRINT: &str = include_str!("golden/chassis_model3_seed7_500.h
 #[test]
 fn random_drive_fingerprint_is_the_golden_value() {
     assert_eq!(
-        maneuver::fingerprint("Model3", 7, 500).unwrap(),
+        dynadreamer_core::sim::fingerprint::vehicle("Model3", 7, 500).unwrap(),
         GOLDEN_FINGERPRINT.trim()
     );
     // The fingerprint is sensitive: another seed or one step more changes it.
     assert_ne!(
-        maneuver::fingerprint("Model3", 8, 500).unwrap(),
+        dynadreamer_core::sim::fingerprint::vehicle("Model3", 8, 500).unwrap(),
         GOLDEN_FINGERPRINT.trim()
     );
     assert_ne!(
-        maneuver::fingerprint("Model3", 7, 501).unwrap(),
+        dynadreamer_core::sim::fingerprint::vehicle("Model3", 7, 501).unwrap(),
         GOLDEN_FINGERPRINT.trim()
     );
 }

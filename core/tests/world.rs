@@ -2,7 +2,7 @@
 //! (issue: driving world).
 
 use dynadreamer_core::sim::env::{
-    hash_step, DrivingEnv, EnvConfig, EnvError, ResetOptions, Scenario, VehicleChoice,
+    DrivingEnv, EnvConfig, EnvError, ResetOptions, Scenario, VehicleChoice,
 };
 use dynadreamer_core::sim::expert::Expert;
 use dynadreamer_core::sim::maps;
@@ -253,7 +253,7 @@ fn expert_episode(env: &mut DrivingEnv, seed: u64, options: &ResetOptions) -> (S
     loop {
         let action = expert.act(env);
         let step = env.step_action(action).unwrap();
-        hash_step(&mut hash, &step);
+        dynadreamer_core::sim::fingerprint::hash_step(&mut hash, &step);
         if step.terminated || step.truncated {
             return (hash.hex(), step.info.step);
         }
@@ -276,9 +276,9 @@ const GOLDEN_WORLD: &str = include_str!("golden/world_urban_seed11_500.hex");
 
 #[test]
 fn world_fingerprint_is_the_golden_value() {
-    let hash = dynadreamer_core::sim::env::fingerprint(Scenario::Urban, 11, 500).unwrap();
+    let hash = dynadreamer_core::sim::fingerprint::world(Scenario::Urban, 11, 500).unwrap();
     assert_eq!(hash, GOLDEN_WORLD.trim());
-    let longer = dynadreamer_core::sim::env::fingerprint(Scenario::Urban, 11, 501).unwrap();
+    let longer = dynadreamer_core::sim::fingerprint::world(Scenario::Urban, 11, 501).unwrap();
     assert_ne!(longer, hash);
 }
 
@@ -289,12 +289,12 @@ const GOLDEN_BEV_64: &str = include_str!("golden/bev_urban_seed11_200_64.hex");
 
 #[test]
 fn rendered_fingerprints_are_the_golden_values() {
-    use dynadreamer_core::sim::env::fingerprint_frames;
-    let at = |size| fingerprint_frames(Scenario::Urban, 11, 200, Some(size)).unwrap();
+    use dynadreamer_core::sim::fingerprint::world_frames;
+    let at = |size| world_frames(Scenario::Urban, 11, 200, Some(size)).unwrap();
     let (large, small) = (at(128), at(64));
     assert_eq!(large, GOLDEN_BEV_128.trim(), "128 px frames");
     assert_eq!(small, GOLDEN_BEV_64.trim(), "64 px frames");
-    let unrendered = fingerprint_frames(Scenario::Urban, 11, 200, None).unwrap();
+    let unrendered = world_frames(Scenario::Urban, 11, 200, None).unwrap();
     assert_ne!(large, unrendered);
 }
 
@@ -312,7 +312,7 @@ fn snapshot_restore_replays_exactly() {
             let step = env
                 .step([0.2, if k % 10 < 5 { 0.02 } else { -0.02 }])
                 .unwrap();
-            hash_step(&mut hash, &step);
+            dynadreamer_core::sim::fingerprint::hash_step(&mut hash, &step);
             hash.bytes(&step.obs.bev);
         }
         hash.hex()

@@ -72,9 +72,7 @@ pub fn draw_map(scenario: &str) -> Result<(usize, usize, Vec<u8>)> {
     Ok((w, h, rgb))
 }
 
-use dynadreamer_core::sim::env::{
-    hash_step, DrivingEnv, EnvConfig, ResetOptions, Scenario, VehicleChoice,
-};
+use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario, VehicleChoice};
 use dynadreamer_core::sim::expert::Expert;
 use dynadreamer_core::sim::task::EndEvent;
 use dynadreamer_core::util::TrajectoryHash;
@@ -160,7 +158,7 @@ pub fn rollout(
                 }
             };
             let step = env.step(action)?;
-            hash_step(&mut hash, &step);
+            dynadreamer_core::sim::fingerprint::hash_step(&mut hash, &step);
             on_frame(episode, step.info.step, &step.obs.bev);
             total += step.reward;
             if let Some(end) = step.info.end {

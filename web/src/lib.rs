@@ -3,8 +3,8 @@
 //! silently.
 
 use dynadreamer_core::demo::DriverChoice;
-use dynadreamer_core::sim::env::{self, Scenario};
-use dynadreamer_core::sim::{fleet, maneuver};
+use dynadreamer_core::sim::env::Scenario;
+use dynadreamer_core::sim::{fingerprint, fleet};
 use wasm_bindgen::prelude::*;
 
 /// Installs the panic hook that forwards panic messages to the JS console.
@@ -23,19 +23,19 @@ pub fn vehicle_names() -> Vec<String> {
 /// `steps` steps): 16 hex digits, identical natively and in wasm.
 #[wasm_bindgen(js_name = chassisFingerprint)]
 pub fn chassis_fingerprint(vehicle: &str, seed: u32, steps: u32) -> Result<String, JsError> {
-    maneuver::fingerprint(vehicle, u64::from(seed), steps as usize)
+    fingerprint::vehicle(vehicle, u64::from(seed), steps as usize)
         .map_err(|e| JsError::new(&e.to_string()))
 }
 
 /// The world fingerprint: `steps` expert-driven env steps of `scenario` from `seed`
-/// (see `dynadreamer_core::sim::env::fingerprint`), 16 hex digits, identical natively.
+/// (see `dynadreamer_core::sim::fingerprint::world`), 16 hex digits, identical natively.
 #[wasm_bindgen(js_name = worldFingerprint)]
 pub fn world_fingerprint(scenario: &str, seed: u32, steps: u32) -> Result<String, JsError> {
     fingerprint_frames(scenario, seed, steps, None)
 }
 
 /// The world fingerprint with `bev` × `bev` frames rendered and their pixels hashed
-/// (`dynadreamer_core::sim::env::fingerprint_frames`), identical natively.
+/// (`dynadreamer_core::sim::fingerprint::world_frames`), identical natively.
 #[wasm_bindgen(js_name = bevFingerprint)]
 pub fn bev_fingerprint(scenario: &str, seed: u32, steps: u32, bev: u32) -> Result<String, JsError> {
     fingerprint_frames(scenario, seed, steps, Some(bev as usize))
@@ -48,7 +48,7 @@ fn fingerprint_frames(
     bev: Option<usize>,
 ) -> Result<String, JsError> {
     let scenario = Scenario::parse(scenario).map_err(|e| JsError::new(&e.to_string()))?;
-    env::fingerprint_frames(scenario, u64::from(seed), steps as usize, bev)
+    fingerprint::world_frames(scenario, u64::from(seed), steps as usize, bev)
         .map_err(|e| JsError::new(&e.to_string()))
 }
 

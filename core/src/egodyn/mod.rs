@@ -211,11 +211,11 @@ impl EgoDynConfig {
     }
 
     /// The paper's sizes with an update budget that trains in under 30 minutes here, and the
-    /// choices that measured better here (results/egodyn/README.md, sessions 9, 10 and 12): the
+    /// choices that measured better here (results/egodyn/README.md, by topic): the
     /// residual reads the last 8 executed actions and only the velocities of x_t, L_aux rolls
     /// out K_pred = 12 steps, α_param = 0.3, the ODE reads the actions through learnt
     /// actuator lags and drive/brake gains, and an imagination encoder reads imagined windows
-    /// after 1000 updates of its own, with α_cons = 1 in them (session 14). With
+    /// after 1000 updates of its own, with α_cons = 1 in them (the imagination encoder). With
     /// `imagination_updates = 0` that α_cons would weigh L_cons on the shared encoder.
     pub fn cpu() -> Self {
         Self {

@@ -18,7 +18,6 @@ use super::maps;
 use super::road::{MapError, RoadMap};
 use super::task::{reward, EndEvent, RewardConfig, RewardInput, RewardTerms, Route, RouteState};
 use super::traffic::{self, EgoView, Traffic, TrafficConfig, TrafficIndex};
-use crate::util::TrajectoryHash;
 
 /// The paper's two scenarios.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -631,50 +630,4 @@ impl EnvBatch {
             .map(|(env, a)| env.step_action(a))
             .collect()
     }
-}
-
-/// Hash of an episode's ego states and rewards: the determinism fingerprint of the world.
-pub fn hash_step(hash: &mut TrajectoryHash, step: &Step) {
-    hash.f64s(&step.info.ego.to_array());
-    hash.f64s(&[step.reward, step.info.position[0], step.info.position[1]]);
-}
-
-/// The world's determinism fingerprint: `steps` env steps of `scenario` driven by the expert
-/// (training pool, randomised, no rendering), starting from `seed` and resetting with the next
-/// seed whenever an episode ends, hashed over every step's ego state, reward and position.
-pub fn fingerprint(scenario: Scenario, seed: u64, steps: usize) -> Result<String, EnvError> {
-    fingerprint_frames(scenario, seed, steps, None)
-}
-
-/// `fingerprint`, rendering `bev` × `bev` frames when given and hashing every frame's pixels
-/// as well: the renderer's determinism fingerprint.
-pub fn fingerprint_frames(
-    scenario: Scenario,
-    seed: u64,
-    steps: usize,
-    bev: Option<usize>,
-) -> Result<String, EnvError> {
-    let mut config = EnvConfig::new(scenario);
-    config.render = false;
-    if let Some(size) = bev {
-        config = config.with_bev_size(size);
-    }
-    let mut env = DrivingEnv::new(config)?;
-    let options = ResetOptions::default();
-    let mut episode_seed = seed;
-    env.reset(episode_seed, &options)?;
-    let mut expert = super::expert::Expert::new();
-    let mut hash = TrajectoryHash::new();
-    for _ in 0..steps {
-        let action = expert.act(&mut env);
-        let step = env.step_action(action)?;
-        hash_step(&mut hash, &step);
-        hash.bytes(&step.obs.bev);
-        if step.terminated || step.truncated {
-            episode_seed += 1;
-            env.reset(episode_seed, &options)?;
-            expert = super::expert::Expert::new();
-        }
-    }
-    Ok(hash.hex())
 }

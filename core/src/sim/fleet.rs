@@ -772,7 +772,7 @@ pub const SCALE_RANGE: (f64, f64) = (0.6, 1.15);
 /// Share of [`scaled_pool_vehicle`]'s draws that keep the training vehicle at its own size.
 pub const UNSCALED_SHARE: f64 = 0.5;
 
-/// A synthetic vehicle for a wider chassis pool (results/egodyn/README.md, session 15): a
+/// A synthetic vehicle for a wider chassis pool (results/egodyn/README.md, the scaled pool): a
 /// training-pool vehicle, kept at its size with probability [`UNSCALED_SHARE`], otherwise
 /// scaled geometrically by s from [`SCALE_RANGE`] ([`VehicleSpec::scaled`]). Draws from `rng`
 /// before the paper's randomisation does (whose CoM offsets stay in metres, so they weigh

@@ -439,16 +439,3 @@ pub fn random_drive_hash(vehicle: &VehicleInstance, seed: u64, steps: usize) -> 
     }
     hash
 }
-
-/// The determinism fingerprint of a fleet vehicle: a randomised instance drawn with `seed`,
-/// driven by [`RandomDriver`] with the same seed for `steps` steps. Checked against a golden
-/// value natively and in wasm.
-pub fn fingerprint(
-    vehicle: &str,
-    seed: u64,
-    steps: usize,
-) -> Result<String, super::fleet::SpecError> {
-    let spec = super::fleet::vehicle(vehicle)?;
-    let instance = VehicleInstance::randomised(&spec, &mut ChaCha8Rng::seed_from_u64(seed));
-    Ok(random_drive_hash(&instance, seed, steps).hex())
-}

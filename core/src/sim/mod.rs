@@ -4,6 +4,7 @@ pub mod bev;
 pub mod chassis;
 pub mod env;
 pub mod expert;
+pub mod fingerprint;
 pub mod fleet;
 pub mod maneuver;
 pub mod maps;
