@@ -89,6 +89,14 @@ pub struct RunConfig {
     /// world-model batch has seen ([`LatentCache`]). 0: the batch's windows only.
     #[serde(default)]
     pub imagination_starts: usize,
+    /// Of the `wm.batch` windows of each world-model update, this many end at the final
+    /// transition of a terminated episode drawn uniformly from the replay (the rest are drawn
+    /// as before; while the replay holds no terminated episode, all are). Departures and
+    /// collisions are a few tenths of a percent of the agent's steps, and uniform windows
+    /// leave the continuation head at their base rate (ĉ ≈ 0.996 at them after 1,700 online
+    /// updates), so leaving the lane costs nothing in imagination. 0: uniform windows only.
+    #[serde(default)]
+    pub terminal_windows: usize,
     /// Updates between metric lines.
     pub log_every: usize,
     /// Env steps between checkpoints (written at the next episode boundary).
@@ -219,6 +227,7 @@ impl TrainConfig {
                 imagination_horizon: 4,
                 imagination_repeats: 1,
                 imagination_starts: 0,
+                terminal_windows: 0,
                 log_every: 1,
                 checkpoint_every: 64,
                 pretrained_egodyn: String::new(),
@@ -238,6 +247,7 @@ impl TrainConfig {
                 imagination_horizon: 16,
                 imagination_repeats: 1,
                 imagination_starts: if name == "paper" { 0 } else { 128 },
+                terminal_windows: 0,
                 log_every: 10,
                 checkpoint_every: 2_000,
                 pretrained_egodyn: String::new(),
@@ -586,6 +596,13 @@ pub fn train(
     }
     if rc.imagination_repeats == 0 {
         bail!("run.imagination_repeats must be at least 1");
+    }
+    if rc.terminal_windows > config.wm.batch {
+        bail!(
+            "run.terminal_windows {} exceeds the world model's batch of {} windows (wm.batch)",
+            rc.terminal_windows,
+            config.wm.batch
+        );
     }
     let mut pretrained = match rc.pretrained_egodyn.as_str() {
         "" => None,
@@ -1164,7 +1181,9 @@ fn world_model_step(
         &config.wm,
         model.filter(|_| uses_psi(config.wm.variant)),
     )?;
-    let starts = sampler.training_starts(config.wm.batch, rng);
+    let terminal = sampler.terminal_starts(config.run.terminal_windows, rng);
+    let mut starts = sampler.training_starts(config.wm.batch - terminal.len(), rng);
+    starts.extend(terminal);
     let batch = sampler.batch(&starts, &config.wm, device)?;
     let losses = wm.losses(&batch, wm_rng)?;
     let grads = losses.total.backward()?;

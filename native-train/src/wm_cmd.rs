@@ -353,6 +353,8 @@ pub struct SequenceSampler<'a> {
     starts: Vec<usize>,
     /// Training windows: (cumulative weight, episode index) per episode with a transition.
     training_weights: Vec<(usize, usize)>,
+    /// Episodes that end in a terminal state and have a transition.
+    terminated: Vec<usize>,
     seq_len: usize,
     egodyn: Option<&'a dynadreamer_core::egodyn::EgoDynamics>,
 }
@@ -386,6 +388,10 @@ impl<'a> SequenceSampler<'a> {
         if training_weights.is_empty() {
             anyhow::bail!("no episode has a transition to learn from");
         }
+        let terminated = (data.episodes.iter().enumerate())
+            .filter(|(_, e)| e.terminated && e.len >= 2)
+            .map(|(index, _)| index)
+            .collect();
         if let Some(e) = egodyn {
             if e.config.context != config.context {
                 anyhow::bail!(
@@ -399,6 +405,7 @@ impl<'a> SequenceSampler<'a> {
             data,
             starts,
             training_weights,
+            terminated,
             seq_len: t,
             egodyn,
         })
@@ -507,6 +514,23 @@ impl<'a> SequenceSampler<'a> {
         let total = self.training_weight();
         (0..count)
             .map(|_| self.training_start(rng.random_range(0..total)))
+            .collect()
+    }
+
+    /// Up to `count` windows that end at a terminated episode's final transition, the episode
+    /// drawn uniformly among the terminated ones (an episode shorter than T is its one padded
+    /// window); none while the replay holds no terminated episode, and no random draw then.
+    pub fn terminal_starts(&self, count: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
+        use rand::Rng;
+        if self.terminated.is_empty() {
+            return Vec::new();
+        }
+        (0..count)
+            .map(|_| {
+                let e = &self.data.episodes
+                    [self.terminated[rng.random_range(0..self.terminated.len())]];
+                e.start + e.len.saturating_sub(self.seq_len)
+            })
             .collect()
     }
 
@@ -1037,5 +1061,47 @@ mod tests {
         };
         assert_eq!(pixel(0, 4), 4.0 / 255.0);
         assert_eq!(pixel(0, t - 1), 4.0 / 255.0);
+    }
+
+    #[test]
+    fn terminal_windows_end_at_a_terminated_episodes_final_transition() {
+        let config = WmConfig::smoke();
+        let t = config.seq_len;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let only_timeouts = dataset(config.tokenizer.image, &[(30, EndEvent::Timeout)]);
+        let sampler = SequenceSampler::new(&only_timeouts, &config, None).unwrap();
+        assert!(sampler.terminal_starts(4, &mut rng).is_empty());
+        let episodes = [
+            (40, EndEvent::Timeout),
+            (5, EndEvent::OutOfLane),
+            (50, EndEvent::Timeout),
+            (t + 10, EndEvent::Collision),
+        ];
+        let d = dataset(config.tokenizer.image, &episodes);
+        let sampler = SequenceSampler::new(&d, &config, None).unwrap();
+        let starts = sampler.terminal_starts(200, &mut rng);
+        assert_eq!(starts.len(), 200);
+        // The short out-of-lane episode is one padded window; the collision's window ends on it.
+        let collision_start = 40 + 5 + 50 + 10;
+        assert!(
+            starts.iter().all(|&s| s == 40 || s == collision_start),
+            "{starts:?}"
+        );
+        let short = starts.iter().filter(|&&s| s == 40).count();
+        assert!(
+            (70..=130).contains(&short),
+            "uniform over the 2 terminated episodes: {short}"
+        );
+        let batch = sampler
+            .batch(&[40, collision_start], &config, &Device::Cpu)
+            .unwrap();
+        let continues = batch.continues.to_vec2::<f32>().unwrap();
+        assert_eq!(continues[0][3], 0.0);
+        assert_eq!(
+            continues[1][t - 2],
+            0.0,
+            "the collision is the window's last transition"
+        );
+        assert!(continues[1][..t - 2].iter().all(|&c| c == 1.0));
     }
 }
