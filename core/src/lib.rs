@@ -11,9 +11,9 @@
 //! - [`util`]: seeded sampling and trajectory hashing shared by every module.
 
 pub mod agent;
-pub mod conv;
 pub mod demo;
 pub mod egodyn;
+pub mod kernels;
 pub mod metrics;
 pub mod nn;
 pub mod optim;

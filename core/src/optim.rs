@@ -13,7 +13,7 @@ use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, InplaceOp2, Layout, Result, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
-use crate::conv::{cpu_slice, with_data};
+use crate::kernels::{cpu_slice, with_data};
 
 const BETA1: f64 = 0.9;
 const BETA2: f64 = 0.999;
@@ -207,7 +207,7 @@ impl InplaceOp2 for AdamUpdate {
             }
         };
         #[cfg(not(target_arch = "wasm32"))]
-        if theta.len() > 1 << 16 && crate::conv::threads() > 1 {
+        if theta.len() > 1 << 16 && crate::kernels::threads() > 1 {
             use rayon::prelude::*;
             const CHUNK: usize = 1 << 16;
             theta

@@ -3,7 +3,7 @@
 //! sigmoid, the GRU cell) equal their compositions from candle's ops.
 
 use candle_core::{Device, Tensor, Var};
-use dynadreamer_core::conv;
+use dynadreamer_core::kernels::conv;
 
 fn rel_diff(a: &Tensor, b: &Tensor) -> f32 {
     let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap();

@@ -1,13 +1,13 @@
 //! `dynadreamer bench conv`: the tokenizer's conv encoder and mirrored transposed-conv decoder
 //! as training steps (forward, loss, backward; no optimiser), with candle 0.11's built-in
-//! kernels and the gemm kernels of `core::conv` side by side in one run, against the machine's
+//! kernels and the gemm kernels of `core::kernels::conv` side by side in one run, against the machine's
 //! matmul peak measured in the same run.
 
-use std::time::Instant;
+use crate::timing::{matmul_peak, median_ms};
 
 use anyhow::Result;
-use candle_core::{DType, Device, Tensor};
-use dynadreamer_core::conv::Post;
+use candle_core::{Device, Tensor};
+use dynadreamer_core::kernels::conv::Post;
 use dynadreamer_core::nn::{Kernels, Params};
 use dynadreamer_core::wm::tokenizer::ConvLayer;
 use serde::Serialize;
@@ -75,26 +75,6 @@ pub struct ConvBench {
     /// gemm over candle on the encoder + decoder step.
     pub speedup: f64,
     pub peak_gflops_per_sec: f64,
-}
-
-/// A 1024³ f32 matmul through candle, the machine's practical peak.
-pub fn matmul_peak(device: &Device) -> Result<f64> {
-    let n = 1024;
-    let a = Tensor::ones((n, n), DType::F32, device)?;
-    let b = Tensor::ones((n, n), DType::F32, device)?;
-    let _ = a.matmul(&b)?;
-    let reps = 8;
-    let t0 = Instant::now();
-    for _ in 0..reps {
-        let _ = a.matmul(&b)?;
-    }
-    Ok(2.0 * (n as f64).powi(3) * reps as f64 / t0.elapsed().as_secs_f64() / 1e9)
-}
-
-/// Median milliseconds of `reps` runs of `f` after one warm-up run.
-pub fn median_ms(reps: usize, f: impl FnMut() -> Result<()>) -> Result<f64> {
-    let start = Instant::now();
-    dynadreamer_core::util::median_ms(reps, &|| start.elapsed().as_secs_f64() * 1e3, f)
 }
 
 pub fn bench_conv(batch: usize, reps: usize) -> Result<ConvBench> {

@@ -86,7 +86,7 @@ fn gemm_conv_matches_candle_in_wasm() {
     let x = Var::from_vec(values(2 * 3 * 16 * 16, 1), (2, 3, 16, 16), &Device::Cpu).unwrap();
     let w = Var::from_vec(values(8 * 3 * 4 * 4, 2), (8, 3, 4, 4), &Device::Cpu).unwrap();
     let b = Var::from_vec(values(8, 3), 8, &Device::Cpu).unwrap();
-    let fast = dynadreamer_core::conv::conv2d(&x, &w, &b, 2, 1).unwrap();
+    let fast = dynadreamer_core::kernels::conv::conv2d(&x, &w, &b, 2, 1).unwrap();
     let reference = x
         .conv2d(&w, 1, 2, 1, 1)
         .unwrap()

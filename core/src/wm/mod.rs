@@ -1,4 +1,4 @@
-//! The Transformer world model (paper Section III-B, III-C; DESIGN.md §5). Built so far:
+//! The Transformer world model (paper Section III-B, III-C; DESIGN.md §5):
 //!
 //! - [`dist`]: symlog two-hot rewards, the unimix categorical latent with straight-through
 //!   sampling, KL balancing with free bits (Eq. `eq:wm-loss`).
@@ -7,8 +7,8 @@
 //! - [`transformer`]: the causal sequence model with DynaDreamer's AdaLN + RoPE + PreMod blocks
 //!   (Eq. `eq:adaln`) and STORM's post-LN blocks, one forward for training and KV-cache stepping.
 //!
-//! Still to come (issue: world model): the joint update of Eq. `eq:dd-loss`, batched
-//! imagination with the ego-dynamics update, the presets' benchmarks and the CLI.
+//! The joint update of Eq. `eq:dd-loss` (world model, ego-dynamics and actor-critic steps on one
+//! replay) is the training loop of `native-train` (`dynadreamer train`).
 
 pub mod dist;
 pub mod model;

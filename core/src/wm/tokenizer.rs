@@ -7,7 +7,7 @@
 use candle_core::{Result, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::conv::{self, Post};
+use crate::kernels::conv::{self, Post};
 use crate::nn::{silu_with, Init, Kernels, Linear, Params};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -23,11 +23,10 @@
 
 use std::sync::Mutex;
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor};
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
-fn fail<T>(message: String) -> Result<T> {
-    Err(candle_core::Error::Msg(message))
-}
+use super::elementwise::{silu_all, silu_grad_all};
+use super::{cpu_slice, fail, for_each_chunk, threads, with_data};
 
 /// The large image side of a convolution: N images of C channels, H × W, read by a k × k
 /// kernel with stride s and zero padding p into Hₒ × Wₒ outputs.
@@ -447,39 +446,6 @@ fn scatter(s: usize, dst: &mut [f32], src: &[f32]) {
     }
 }
 
-/// Runs `f(index, chunk)` over consecutive `len`-sized chunks, on rayon's pool natively.
-pub(crate) fn for_each_chunk(
-    data: &mut [f32],
-    len: usize,
-    f: impl Fn(usize, &mut [f32]) + Sync + Send,
-) {
-    if len == 0 {
-        return;
-    }
-    #[cfg(not(target_arch = "wasm32"))]
-    {
-        use rayon::prelude::*;
-        if crate::conv::threads() > 1 && data.len() >= 1 << 15 {
-            data.par_chunks_mut(len)
-                .enumerate()
-                .for_each(|(i, c)| f(i, c));
-            return;
-        }
-    }
-    data.chunks_mut(len).enumerate().for_each(|(i, c)| f(i, c));
-}
-
-pub(crate) fn threads() -> usize {
-    #[cfg(not(target_arch = "wasm32"))]
-    {
-        candle_core::utils::get_num_threads()
-    }
-    #[cfg(target_arch = "wasm32")]
-    {
-        1
-    }
-}
-
 /// A strided view of a matrix for gemm: element (i, j) is at data[i·rs + j·cs].
 #[derive(Clone, Copy)]
 struct View<'a> {
@@ -618,34 +584,6 @@ unsafe fn gemm_threads(
     Ok(())
 }
 
-pub(crate) fn cpu_slice<'a>(
-    storage: &'a CpuStorage,
-    layout: &Layout,
-    what: &str,
-) -> Result<&'a [f32]> {
-    let CpuStorage::F32(data) = storage else {
-        return fail(format!("conv: {what} must be f32"));
-    };
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(&data[start..end]),
-        None => fail(format!("conv: {what} must be contiguous")),
-    }
-}
-
-/// Calls `f` with the f32 data of a contiguous CPU tensor.
-pub(crate) fn with_data<T>(
-    t: &Tensor,
-    what: &str,
-    f: impl FnOnce(&[f32]) -> Result<T>,
-) -> Result<T> {
-    let t = t.contiguous()?;
-    let (storage, layout) = t.storage_and_layout();
-    match &*storage {
-        Storage::Cpu(cpu) => f(cpu_slice(cpu, layout, what)?),
-        _ => fail(format!("conv: {what} must be on the CPU")),
-    }
-}
-
 fn dims4(layout: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
     match layout.dims() {
         &[a, b, c, d] => Ok((a, b, c, d)),
@@ -706,7 +644,7 @@ impl FusedSilu {
 
     fn apply(&self, y: &mut Vec<f32>) {
         if self.enabled {
-            let out = crate::nn::silu_all(y);
+            let out = silu_all(y);
             *lock(&self.pre) = Some(std::mem::replace(y, out));
         }
     }
@@ -720,7 +658,7 @@ impl FusedSilu {
             Some(pre) => pre,
             None => return fail("conv: SiLU pre-activation missing (backward ran twice?)".into()),
         };
-        Ok(Some(crate::nn::silu_grad_all(&pre, g)))
+        Ok(Some(silu_grad_all(&pre, g)))
     }
 }
 
