@@ -41,6 +41,9 @@ fi
 step "cargo fmt --check"
 cargo fmt --all --check
 
+step "imports: no command imports another, no two files import each other"
+scripts/check-imports.sh
+
 step "cargo clippy"
 cargo clippy --workspace --all-targets -- -D warnings
 

@@ -2,32 +2,15 @@
 //! natively on one thread, with the milliseconds of each tick's phases. The same code runs in
 //! the page's worker, so this says where a tick's time goes before a browser is opened.
 
+use crate::run_dir::load_export;
 use std::path::Path;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
-use dynadreamer_core::demo::{DriverChoice, ModelCard, Models, Session, TickTiming};
+use anyhow::Result;
+use dynadreamer_core::demo::{DriverChoice, Session, TickTiming};
 use dynadreamer_core::metrics::relative_errors;
 use dynadreamer_core::sim::fleet::Theta;
 use serde::Serialize;
-
-/// The networks of an export folder (`dynadreamer export`): config.json, wm, actor and egodyn
-/// safetensors (actor and egodyn optional, as in the page).
-pub fn load_export(dir: &Path) -> Result<Models> {
-    let read = |name: &str| std::fs::read(dir.join(name));
-    let config = read("config.json").with_context(|| format!("{}/config.json", dir.display()))?;
-    let card: ModelCard = serde_json::from_slice(&config)
-        .with_context(|| format!("{}/config.json", dir.display()))?;
-    let wm = read("wm.safetensors").with_context(|| format!("{}/wm.safetensors", dir.display()))?;
-    let actor = read("actor.safetensors").ok();
-    let ego = read("egodyn.safetensors").ok();
-    Ok(Models::from_bytes(
-        card,
-        &wm,
-        actor.as_deref(),
-        ego.as_deref(),
-    )?)
-}
 
 #[derive(Debug, Serialize)]
 pub struct DemoBench {

@@ -23,7 +23,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::train_cmd::with_overrides;
+use crate::config::with_overrides;
 
 /// The perfect-model diagnostic's whole config: its schedule and the actor-critic's settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -219,7 +219,7 @@ pub fn probe_cmd(weights: &Path, episodes: usize, steer_sigma: f64) -> Result<Pr
     if episodes < 8 {
         bail!("diag probe: --episodes {episodes}: need at least 8 (a quarter is held out)");
     }
-    let models = crate::demo_cmd::load_export(weights)?;
+    let models = crate::run_dir::load_export(weights)?;
     let card = &models.card;
     let pilot = Pilot {
         wm: &models.wm,
@@ -428,7 +428,7 @@ pub fn clone_cmd(
         loop {
             let state = privileged_features(&env).expect("running after reset");
             let a = expert.act(&mut env);
-            crate::train_cmd::demonstration_noise_step(&mut drift, sigma, &mut rng);
+            crate::demonstrations::demonstration_noise_step(&mut drift, sigma, &mut rng);
             features.push(state);
             labels.push([a.acc() as f32, a.steer() as f32]);
             let step = env.step([
@@ -441,7 +441,7 @@ pub fn clone_cmd(
         }
     }
     let device = Device::Cpu;
-    let agent_config = crate::train_cmd::TrainConfig::preset("cpu")?.agent;
+    let agent_config = crate::config::TrainConfig::preset("cpu")?.agent;
     let mut agent = Agent::new(
         dynadreamer_core::nn::Params::seeded(0, &device),
         agent_config,

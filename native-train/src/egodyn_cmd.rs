@@ -5,78 +5,21 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
-use candle_core::{Device, Tensor};
+use anyhow::{bail, Result};
+use candle_core::Device;
 use dynadreamer_core::egodyn::data::{collect, Dataset, Exploration};
 use dynadreamer_core::egodyn::online::OnlineIdentifier;
 use dynadreamer_core::egodyn::train::Trainer;
-use dynadreamer_core::egodyn::{
-    EgoDynConfig, EgoDynamics, Normaliser, RolloutContext, Variant, STATE_DIM, THETA_DIM,
-};
-use dynadreamer_core::metrics;
+use dynadreamer_core::egodyn::{EgoDynConfig, EgoDynamics, Normaliser, RolloutContext, Variant};
 use dynadreamer_core::sim::env::VehicleChoice;
 use dynadreamer_core::sim::fleet::Theta;
 use serde::Serialize;
 
-/// A one-line progress bar with rate and ETA on stderr.
-pub struct Progress {
-    label: String,
-    total: usize,
-    start: Instant,
-    last: Instant,
-}
-
-impl Progress {
-    pub fn new(label: &str, total: usize) -> Self {
-        let now = Instant::now();
-        Self {
-            label: label.into(),
-            total,
-            start: now,
-            last: now,
-        }
-    }
-
-    pub fn tick(&mut self, done: usize, extra: &str) {
-        let now = Instant::now();
-        if done < self.total && now.duration_since(self.last).as_secs_f64() < 0.5 {
-            return;
-        }
-        self.last = now;
-        let elapsed = now.duration_since(self.start).as_secs_f64();
-        let rate = done as f64 / elapsed.max(1e-9);
-        let eta = (self.total - done.min(self.total)) as f64 / rate.max(1e-9);
-        let width = 30;
-        let filled = (width * done / self.total.max(1)).min(width);
-        eprint!(
-            "\r{} [{}{}] {done}/{} {:.1}/s ETA {:.0}s {extra}   ",
-            self.label,
-            "#".repeat(filled),
-            "-".repeat(width - filled),
-            self.total,
-            rate,
-            eta
-        );
-        if done >= self.total {
-            eprintln!();
-        }
-        let _ = std::io::stderr().flush();
-    }
-
-    pub fn elapsed(&self) -> f64 {
-        self.start.elapsed().as_secs_f64()
-    }
-}
-
-/// The evaluation files written next to a training file `FILE`: `FILE.eval` (training-pool
-/// vehicles, other seeds) and `FILE.zero-shot` (Fusorosa and Microlino).
-pub fn eval_paths(train: &Path) -> (PathBuf, PathBuf) {
-    let stem = train.with_extension("");
-    (
-        stem.with_extension("eval.safetensors"),
-        stem.with_extension("zero-shot.safetensors"),
-    )
-}
+use crate::metrics::{
+    by_vehicle, horizon_mae, id_metrics, identify, summarise, HorizonMae, IdMetrics,
+};
+use crate::progress::Progress;
+use crate::run_dir::{eval_paths, load_data, load_egodyn_run, load_files, write_atomic, RunInfo};
 
 /// What `egodyn collect` reports.
 #[derive(Clone, Debug, Serialize)]
@@ -193,7 +136,7 @@ pub fn collect_with_agent(
 
     let threads = threads.clamp(1, episodes.max(1));
     let worker = |first: usize| -> Result<Vec<(usize, Dataset)>> {
-        let trained = crate::eval_cmd::load_run(run)?;
+        let trained = crate::run_dir::load_trained_run(run)?;
         let pilot = Pilot {
             wm: &trained.wm,
             actor: Some(trained.agent.actor()),
@@ -247,52 +190,6 @@ pub fn collect_with_agent(
     dynadreamer_core::egodyn::data::in_episode_order(threads, 0, worker)
 }
 
-/// Writes through a temporary file and a rename, so a killed run leaves no half file.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
-    Ok(())
-}
-
-/// The episodes of every file in `paths`, in order, without their BEV frames: the module reads
-/// none, and files with and without them can then mix.
-pub fn load_files(paths: &[PathBuf]) -> Result<Dataset> {
-    let mut all: Option<Dataset> = None;
-    for path in paths {
-        let mut d = load_data(path)?;
-        d.frames = Vec::new();
-        d.frame_size = 0;
-        match &mut all {
-            None => all = Some(d),
-            Some(all) => all.append(d),
-        }
-    }
-    all.ok_or_else(|| anyhow::anyhow!("no data file given"))
-}
-
-pub fn load_data(path: &Path) -> Result<Dataset> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    Dataset::from_safetensors(&bytes).with_context(|| format!("in {}", path.display()))
-}
-
-/// What a training run leaves in its folder besides the weights.
-#[derive(Clone, Debug, Serialize, serde::Deserialize)]
-pub struct RunInfo {
-    pub config: EgoDynConfig,
-    pub data: String,
-    /// Further training files beside `data`.
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub more_data: Vec<String>,
-    pub seconds: f64,
-    pub final_aux: f32,
-    pub final_param: f32,
-    /// The learnt actuator time constants `tau_*` (s) and the drive and brake gains on a_max
-    /// (1 unless learnt), when the model has the lags.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub actuators: Option<std::collections::BTreeMap<String, f32>>,
-}
-
 /// `egodyn train` on the episodes of every file in `data` (at least one; the first one's
 /// evaluation files are the run's default in `egodyn eval`).
 pub fn train_cmd(
@@ -311,7 +208,7 @@ pub fn train_cmd(
         config.updates = u;
     }
     config.seed = seed;
-    let config = crate::train_cmd::with_overrides(&config, sets)?;
+    let config = crate::config::with_overrides(&config, sets)?;
     // Measured here: one thread runs an update of this small model in 320 ms, two in 430 ms
     // (the per-op overhead of rayon outweighs the split); a user's own setting wins.
     crate::pin_gemm_threads(1);
@@ -434,7 +331,7 @@ pub fn distil_cmd(
     out: &Path,
 ) -> Result<RunInfo> {
     crate::pin_gemm_threads(1);
-    let (model, trained) = load_run(weights)?;
+    let (model, trained) = load_egodyn_run(weights)?;
     let files: Vec<PathBuf> = if data.is_empty() {
         std::iter::once(&trained.data)
             .chain(&trained.more_data)
@@ -454,7 +351,7 @@ pub fn distil_cmd(
     }
     let mut config = model.config.clone();
     config.imagination_updates = updates;
-    let config = crate::train_cmd::with_overrides(&config, sets)?;
+    let config = crate::config::with_overrides(&config, sets)?;
     if config.k_pred < 2 {
         bail!(
             "egodyn distil: with k_pred {} the rollout reaches no imagined window, so there is \
@@ -482,53 +379,6 @@ pub fn distil_cmd(
     Ok(info)
 }
 
-/// Loads a trained module from its run folder.
-pub fn load_run(dir: &Path) -> Result<(EgoDynamics, RunInfo)> {
-    let info: RunInfo = serde_json::from_str(
-        &std::fs::read_to_string(dir.join("run.json"))
-            .with_context(|| format!("reading {}/run.json", dir.display()))?,
-    )
-    .with_context(|| format!("parsing {}/run.json", dir.display()))?;
-    let bytes = std::fs::read(dir.join("weights.safetensors"))
-        .with_context(|| format!("reading {}/weights.safetensors", dir.display()))?;
-    let model = EgoDynamics::from_safetensors(info.config.clone(), &bytes, &Device::Cpu)?;
-    Ok((model, info))
-}
-
-/// Identification metrics of one evaluation set.
-#[derive(Clone, Debug, Default, Serialize)]
-pub struct IdMetrics {
-    pub episodes: usize,
-    pub windows: usize,
-    /// Mean over episodes of the per-window relative error, per parameter and averaged.
-    pub rel_err_mean: f64,
-    pub rel_err_per_param: std::collections::BTreeMap<String, f64>,
-    /// The same mean relative error for the ODE's identifiable combinations
-    /// ([`Theta::COMBINATION_NAMES`]): how well the motion itself is identified, apart from
-    /// the common scale of m, Iz, Cf and Cr, which in the ODE's linear regime only the prior
-    /// can supply.
-    pub rel_err_combinations: std::collections::BTreeMap<String, f64>,
-    pub rel_err: f64,
-    pub log_mse: f64,
-    /// Standard deviation of the per-episode relative error across episodes.
-    pub consistency: f64,
-    /// Per parameter, [mean, std] over episodes of θ* and of the episode's mean θ̂ (the paper's
-    /// Table tab:param_detail).
-    pub truth: std::collections::BTreeMap<String, [f64; 2]>,
-    pub predicted: std::collections::BTreeMap<String, [f64; 2]>,
-}
-
-/// Prediction metrics at horizons 1, 3, 5: normalised MAE (mean over components of
-/// |x̂ − x| / s) and per-component MAE in physical units.
-#[derive(Clone, Debug, Default, Serialize)]
-pub struct HorizonMae {
-    pub h1: f64,
-    pub h3: f64,
-    pub h5: f64,
-    pub per_component: std::collections::BTreeMap<String, [f64; 3]>,
-    pub origins: usize,
-}
-
 #[derive(Clone, Debug, Serialize)]
 pub struct EvalReport {
     pub variant: String,
@@ -545,194 +395,9 @@ pub struct EvalReport {
     pub mae_fixed_context: std::collections::BTreeMap<String, HorizonMae>,
 }
 
-const STATE_NAMES: [&str; STATE_DIM] = ["vx", "vy", "ax", "ay", "yaw_rate", "yaw_accel"];
-const CHUNK: usize = 512;
-
-/// θ̂ for every step of `data` that has a full window (t ≥ K − 1), by episode.
-fn identify(model: &EgoDynamics, data: &Dataset) -> Result<Vec<Vec<[f32; THETA_DIM]>>> {
-    let k = model.config.window;
-    let mut out = Vec::new();
-    for ep in &data.episodes {
-        let steps: Vec<usize> = (ep.start + k - 1..ep.start + ep.len).collect();
-        let mut thetas = Vec::new();
-        for chunk in steps.chunks(CHUNK) {
-            let (mut ws, mut wa) = (Vec::new(), Vec::new());
-            for &i in chunk {
-                data.window_into(i, k, &mut ws, &mut wa);
-            }
-            let b = chunk.len();
-            let states = Tensor::from_vec(ws, (b, k, STATE_DIM), model.device())?;
-            let actions = Tensor::from_vec(wa, (b, k, 2), model.device())?;
-            let enc = model.encode(&states, &actions)?;
-            for row in enc.theta_hat.to_vec2::<f32>()? {
-                thetas.push(std::array::from_fn(|j| row[j]));
-            }
-        }
-        out.push(thetas);
-    }
-    Ok(out)
-}
-
-pub fn id_metrics(model: &EgoDynamics, data: &Dataset) -> Result<IdMetrics> {
-    Ok(summarise(data, &identify(model, data)?, |_| true))
-}
-
-/// The identification metrics of each vehicle of `data` alone, by name, from θ̂ by step.
-fn by_vehicle(
-    data: &Dataset,
-    thetas: &[Vec<[f32; THETA_DIM]>],
-) -> std::collections::BTreeMap<String, IdMetrics> {
-    let names: std::collections::BTreeSet<&str> =
-        data.episodes.iter().map(|e| e.vehicle.as_str()).collect();
-    names
-        .into_iter()
-        .map(|name| {
-            let metrics = summarise(data, thetas, |e| e.vehicle == name);
-            (name.to_string(), metrics)
-        })
-        .collect()
-}
-
-/// The identification metrics of the episodes of `data` that `keep` accepts, from their θ̂ by
-/// step (`identify`).
-fn summarise(
-    data: &Dataset,
-    thetas: &[Vec<[f32; THETA_DIM]>],
-    keep: impl Fn(&dynadreamer_core::egodyn::data::EpisodeInfo) -> bool,
-) -> IdMetrics {
-    let mut per_episode = Vec::new();
-    let mut per_param = [0.0f64; THETA_DIM];
-    let mut per_combination = [0.0f64; 4];
-    let mut log_mse = Vec::new();
-    let mut windows = 0;
-    let mut counted = 0;
-    let mut truths: [Vec<f64>; THETA_DIM] = Default::default();
-    let mut predictions: [Vec<f64>; THETA_DIM] = Default::default();
-    for (ep, est) in data.episodes.iter().zip(thetas) {
-        if est.is_empty() || !keep(ep) {
-            continue;
-        }
-        counted += 1;
-        windows += est.len();
-        for k in 0..THETA_DIM {
-            truths[k].push(ep.theta[k] as f64);
-            predictions[k].push(est.iter().map(|t| t[k] as f64).sum::<f64>() / est.len() as f64);
-        }
-        let mut ep_param = [0.0f64; THETA_DIM];
-        let mut ep_log = 0.0;
-        for t in est {
-            let r = metrics::relative_errors(t, &ep.theta);
-            for k in 0..THETA_DIM {
-                ep_param[k] += r[k] / est.len() as f64;
-            }
-            ep_log += metrics::log_mse(t, &ep.theta) / est.len() as f64;
-            let r =
-                metrics::relative_errors(&Theta::combinations(t), &Theta::combinations(&ep.theta));
-            for k in 0..4 {
-                per_combination[k] += r[k] / est.len() as f64;
-            }
-        }
-        for k in 0..THETA_DIM {
-            per_param[k] += ep_param[k];
-        }
-        per_episode.push(ep_param.iter().sum::<f64>() / THETA_DIM as f64);
-        log_mse.push(ep_log);
-    }
-    let n = counted.max(1) as f64;
-    let rel = metrics::mean(&per_episode);
-    IdMetrics {
-        episodes: counted,
-        windows,
-        rel_err_mean: rel,
-        rel_err_per_param: Theta::NAMES
-            .iter()
-            .zip(per_param)
-            .map(|(name, v)| (name.to_string(), v / n))
-            .collect(),
-        rel_err_combinations: Theta::COMBINATION_NAMES
-            .iter()
-            .zip(per_combination)
-            .map(|(name, v)| (name.to_string(), v / n))
-            .collect(),
-        rel_err: rel,
-        log_mse: metrics::mean(&log_mse),
-        consistency: metrics::std_dev(&per_episode),
-        truth: mean_std_by_name(&truths),
-        predicted: mean_std_by_name(&predictions),
-    }
-}
-
-fn mean_std_by_name(
-    values: &[Vec<f64>; THETA_DIM],
-) -> std::collections::BTreeMap<String, [f64; 2]> {
-    Theta::NAMES
-        .iter()
-        .zip(values)
-        .map(|(name, v)| (name.to_string(), [metrics::mean(v), metrics::std_dev(v)]))
-        .collect()
-}
-
-/// Normalised and per-component MAE of open-loop rollouts from every origin of `data` with a
-/// full window and five valid next states.
-pub fn horizon_mae(
-    model: &EgoDynamics,
-    data: &Dataset,
-    context: RolloutContext,
-) -> Result<HorizonMae> {
-    let k = model.config.window;
-    let horizon = 5;
-    let scale = model.norm.state_scale;
-    // Origins whose next five states are all valid.
-    let origins: Vec<usize> = data
-        .origins()
-        .into_iter()
-        .filter(|&i| {
-            let ep = data.episode(i);
-            i + horizon < ep.start + ep.len && (1..=horizon).all(|h| data.valid[i + h] == 1)
-        })
-        .collect();
-    let mut sums = [[0.0f64; STATE_DIM]; 5];
-    for chunk in origins.chunks(CHUNK) {
-        let batch = data.batch(chunk, k, horizon, model.device())?;
-        let enc = model.encode(&batch.window_states, &batch.window_actions)?;
-        let pred = model.rollout_with(&enc, &batch, horizon, context)?;
-        let err = (pred - &batch.targets)?.abs()?.to_vec3::<f32>()?;
-        for sample in err {
-            for (h, row) in sample.iter().enumerate() {
-                for c in 0..STATE_DIM {
-                    sums[h][c] += row[c] as f64;
-                }
-            }
-        }
-    }
-    let n = origins.len().max(1) as f64;
-    let normed = |h: usize| -> f64 {
-        (0..STATE_DIM)
-            .map(|c| sums[h][c] / n / scale[c] as f64)
-            .sum::<f64>()
-            / STATE_DIM as f64
-    };
-    Ok(HorizonMae {
-        h1: normed(0),
-        h3: normed(2),
-        h5: normed(4),
-        per_component: STATE_NAMES
-            .iter()
-            .enumerate()
-            .map(|(c, name)| {
-                (
-                    name.to_string(),
-                    [sums[0][c] / n, sums[2][c] / n, sums[4][c] / n],
-                )
-            })
-            .collect(),
-        origins: origins.len(),
-    })
-}
-
 /// `egodyn eval`: the metrics on the run's evaluation files (or `data`'s).
 pub fn eval_cmd(weights: &Path, data: Option<&Path>) -> Result<EvalReport> {
-    let (model, info) = load_run(weights)?;
+    let (model, info) = load_egodyn_run(weights)?;
     let train = data.map_or_else(|| PathBuf::from(&info.data), Path::to_path_buf);
     let (eval_path, zero_path) = eval_paths(&train);
     let in_dist = load_data(&eval_path)?;
@@ -771,7 +436,7 @@ pub fn eval_cmd(weights: &Path, data: Option<&Path>) -> Result<EvalReport> {
 /// `egodyn eval --trace FILE`: θ̂ over the first zero-shot episode of `vehicle`, step by step
 /// through the online identifier, as CSV (step, time, θ̂…, θ*…).
 pub fn trace_csv(weights: &Path, data: Option<&Path>, vehicle: &str) -> Result<String> {
-    let (model, info) = load_run(weights)?;
+    let (model, info) = load_egodyn_run(weights)?;
     let train = data.map_or_else(|| PathBuf::from(&info.data), Path::to_path_buf);
     let (_, zero_path) = eval_paths(&train);
     let zero = load_data(&zero_path)?;

@@ -8,170 +8,18 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use candle_core::Device;
-use dynadreamer_core::agent::Agent;
 use dynadreamer_core::egodyn::data::Dataset;
-use dynadreamer_core::egodyn::EgoDynamics;
 use dynadreamer_core::metrics;
-use dynadreamer_core::nn::Params;
 use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario, VehicleChoice};
 use dynadreamer_core::sim::task::EndEvent;
-use dynadreamer_core::wm::model::WorldModel;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 
-use crate::train_cmd::TrainConfig;
+use crate::eval_report::{ConditionMetrics, EpisodeTrace, EvalReport, StateMae};
+use crate::run_dir::{load_trained_run, TrainedRun};
 use dynadreamer_core::agent::pilot::{Driver, Pilot};
-
-/// Unmeasurable figures are NaN in memory and null in eval.json (JSON has no NaN).
-fn nullable<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
-    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
-}
-
-/// A figure an older eval.json does not hold reads as unmeasured.
-fn unmeasured() -> f64 {
-    f64::NAN
-}
-
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
-pub struct StateMae {
-    #[serde(deserialize_with = "nullable")]
-    pub h1: f64,
-    #[serde(deserialize_with = "nullable")]
-    pub h3: f64,
-    #[serde(deserialize_with = "nullable")]
-    pub h5: f64,
-}
-
-/// One condition's metrics (the fields of the issue's `eval.json`, then the breakdowns of the
-/// paper's Table tab:param_detail and Fig. fig:lowdim_comp).
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
-pub struct ConditionMetrics {
-    pub episodes: usize,
-    #[serde(deserialize_with = "nullable")]
-    pub success: f64,
-    #[serde(deserialize_with = "nullable")]
-    pub collision: f64,
-    #[serde(deserialize_with = "nullable")]
-    pub out_of_lane: f64,
-    #[serde(deserialize_with = "nullable")]
-    pub timeout: f64,
-    #[serde(deserialize_with = "nullable")]
-    pub reward: f64,
-    #[serde(deserialize_with = "nullable")]
-    pub heading_error: f64,
-    #[serde(deserialize_with = "nullable")]
-    pub lateral_deviation: f64,
-    #[serde(deserialize_with = "nullable")]
-    pub jerk: f64,
-    #[serde(deserialize_with = "nullable")]
-    pub speed: f64,
-    #[serde(deserialize_with = "nullable")]
-    pub psnr: f64,
-    #[serde(deserialize_with = "nullable")]
-    pub bev_mae: f64,
-    #[serde(deserialize_with = "nullable")]
-    pub kl: f64,
-    /// The world model's continuation head ĉ_t = P(x_{t+1} is not terminal) on the driven
-    /// episodes: mean over the transitions into a terminal state (collision, out of lane,
-    /// arrival; ideal 0) and over every other transition (ideal 1). Imagined returns see an
-    /// episode end only through ĉ.
-    #[serde(default = "unmeasured", deserialize_with = "nullable")]
-    pub continue_at_end: f64,
-    #[serde(default = "unmeasured", deserialize_with = "nullable")]
-    pub continue_elsewhere: f64,
-    /// Mean |r̂_t − r_t| of the reward head on the driven episodes.
-    #[serde(default = "unmeasured", deserialize_with = "nullable")]
-    pub reward_error: f64,
-    pub state_mae: StateMae,
-    #[serde(deserialize_with = "nullable")]
-    pub param_rel_err: f64,
-    #[serde(deserialize_with = "nullable")]
-    pub param_log_mse: f64,
-    #[serde(deserialize_with = "nullable")]
-    pub param_consistency: f64,
-    /// Per parameter: relative error, and [mean, std] over episodes of θ* and of θ̂.
-    #[serde(default)]
-    pub param_rel_err_per_param: BTreeMap<String, f64>,
-    #[serde(default)]
-    pub param_truth: BTreeMap<String, [f64; 2]>,
-    #[serde(default)]
-    pub param_predicted: BTreeMap<String, [f64; 2]>,
-    /// Ego-state MAE at H5 per component, in SI units.
-    #[serde(default)]
-    pub state_mae_h5_per_component: BTreeMap<String, f64>,
-}
-
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct EvalReport {
-    pub variant: String,
-    pub scenario: String,
-    pub env_steps: usize,
-    pub seed: u64,
-    pub conditions: BTreeMap<String, ConditionMetrics>,
-}
-
-/// One evaluation episode step by step (the first episode of each condition), for the report's
-/// θ̂ traces and tracking figures (`eval_traces.json`).
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
-pub struct EpisodeTrace {
-    pub vehicle: String,
-    pub end: String,
-    /// θ̂_t (empty where no ego-dynamics module identifies) and θ*.
-    pub theta_hat: Vec<[f32; 7]>,
-    pub theta_true: [f32; 7],
-    /// Signed lateral deviation (m) and heading error (rad) after each step.
-    pub lateral_deviation: Vec<f64>,
-    pub heading_error: Vec<f64>,
-    /// a_t = [acc, steer].
-    pub actions: Vec<[f32; 2]>,
-}
-
-/// A trained run's modules, from `run/checkpoint`.
-pub struct TrainedRun {
-    pub config: TrainConfig,
-    pub env_steps: usize,
-    pub wm: WorldModel,
-    pub agent: Agent,
-    pub ego: Option<EgoDynamics>,
-}
-
-pub fn load_run(run: &Path) -> Result<TrainedRun> {
-    let config = TrainConfig::from_toml(
-        &std::fs::read_to_string(run.join("config.toml"))
-            .with_context(|| format!("{} is not a run folder", run.display()))?,
-    )?;
-    let dir = run.join("checkpoint");
-    let state = crate::train_cmd::read_state(&dir)
-        .with_context(|| format!("{} has no readable checkpoint", run.display()))?;
-    let env_steps = state.env_steps;
-    let device = Device::Cpu;
-    let load = |name: &str| -> Result<Params> {
-        Ok(Params::loaded(
-            crate::train_cmd::read_safetensors(&dir.join(name))?,
-            &device,
-        ))
-    };
-    let wm = WorldModel::new(&load("wm.safetensors")?, config.wm.clone())?;
-    let inputs = config.wm.actor_inputs();
-    let agent = Agent::from_loaded(load("agent.safetensors")?, config.agent.clone(), inputs)?;
-    let ego = match state.egodyn {
-        Some((ego_config, ..)) => {
-            let bytes = std::fs::read(dir.join("egodyn.safetensors"))?;
-            Some(EgoDynamics::from_safetensors(ego_config, &bytes, &device)?)
-        }
-        None => None,
-    };
-    Ok(TrainedRun {
-        config,
-        env_steps,
-        wm,
-        agent,
-        ego,
-    })
-}
 
 fn condition_vehicle(name: &str) -> Result<VehicleChoice> {
     Ok(match name {
@@ -321,24 +169,24 @@ fn evaluate_condition(
     let long_enough = data
         .episodes
         .iter()
-        .any(|e| e.len >= crate::wm_cmd::EVAL_STEPS);
-    if long_enough && crate::wm_cmd::evaluable(&run.wm.config) {
+        .any(|e| e.len >= crate::metrics::EVAL_STEPS);
+    if long_enough && crate::metrics::evaluable(&run.wm.config) {
         let wm_ego = run.ego.as_ref();
         let split =
-            crate::wm_cmd::split_metrics(&run.wm, &data, wm_ego, episodes.clamp(1, 32), &mut rng)?;
+            crate::metrics::split_metrics(&run.wm, &data, wm_ego, episodes.clamp(1, 32), &mut rng)?;
         m.psnr = split.psnr;
         m.bev_mae = split.mae;
         m.kl = split.kl_prior_posterior;
     }
     if let Some(ego) = &run.ego {
-        let id = crate::egodyn_cmd::id_metrics(ego, &data)?;
+        let id = crate::metrics::id_metrics(ego, &data)?;
         m.param_rel_err = id.rel_err;
         m.param_log_mse = id.log_mse;
         m.param_consistency = id.consistency;
         m.param_rel_err_per_param = id.rel_err_per_param;
         m.param_truth = id.truth;
         m.param_predicted = id.predicted;
-        let mae = crate::egodyn_cmd::horizon_mae(
+        let mae = crate::metrics::horizon_mae(
             ego,
             &data,
             dynadreamer_core::egodyn::RolloutContext::Refreshed,
@@ -364,13 +212,13 @@ pub fn eval_run(
     conditions: &[String],
     seed: u64,
 ) -> Result<EvalReport> {
-    let run = load_run(run_dir)?;
-    if !crate::wm_cmd::evaluable(&run.wm.config) {
+    let run = load_trained_run(run_dir)?;
+    if !crate::metrics::evaluable(&run.wm.config) {
         eprintln!(
             "warning: this run's world model was trained on {}-step sequences, shorter than the \
              {}-step evaluation sequences: its BEV PSNR, MAE and KL are left unmeasured (NaN)",
             run.wm.config.seq_len,
-            crate::wm_cmd::EVAL_STEPS
+            crate::metrics::EVAL_STEPS
         );
     }
     let mut report = EvalReport {
@@ -396,7 +244,7 @@ pub fn eval_run(
     )?;
     std::fs::write(
         run_dir.join("eval.md"),
-        crate::tables_cmd::tables(&[(run_dir.display().to_string(), report.clone())]),
+        crate::tables::tables(&[(run_dir.display().to_string(), report.clone())]),
     )?;
     Ok(report)
 }

@@ -65,7 +65,7 @@ fn rewrite(
 
 pub fn export(run: &Path, out: &Path, precision: Precision) -> Result<ExportReport> {
     // Loading the run first checks that every file is complete and matches the config.
-    let trained = crate::eval_cmd::load_run(run)?;
+    let trained = crate::run_dir::load_trained_run(run)?;
     std::fs::create_dir_all(out)?;
     let dtype = if precision.half {
         DType::F16

@@ -1,6 +1,18 @@
 //! The `dynadreamer` command line: every subcommand is a function here returning its
 //! machine-readable result, so integration tests call the same code the binary runs.
 
+// Shared by the commands; none of them imports a command module.
+pub mod config;
+pub mod demonstrations;
+pub mod eval_report;
+pub mod metrics;
+pub mod progress;
+pub mod run_dir;
+pub mod sampler;
+pub mod tables;
+pub mod timing;
+
+// The commands.
 pub mod demo_cmd;
 pub mod diag_cmd;
 pub mod egodyn_cmd;
@@ -9,7 +21,6 @@ pub mod export_cmd;
 pub mod fleet_cmd;
 pub mod report_cmd;
 pub mod speed_cmd;
-pub mod tables_cmd;
 pub mod train_cmd;
 pub mod wm_cmd;
 pub mod world_cmd;

@@ -542,7 +542,8 @@ fn main() -> Result<()> {
             out,
             resume,
         } => {
-            use dynadreamer_train::train_cmd::{train, TrainConfig};
+            use dynadreamer_train::config::TrainConfig;
+            use dynadreamer_train::train_cmd::train;
             let saved = out.join("config.toml");
             let base = match config {
                 Some(path) => TrainConfig::from_toml(&std::fs::read_to_string(&path)?)?,
@@ -603,8 +604,8 @@ fn main() -> Result<()> {
             }
         }
         Command::Tables { runs, out } => {
-            let runs = dynadreamer_train::tables_cmd::load(&runs)?;
-            let text = dynadreamer_train::tables_cmd::tables(&runs);
+            let runs = dynadreamer_train::tables::load(&runs)?;
+            let text = dynadreamer_train::tables::tables(&runs);
             match out {
                 Some(path) => std::fs::write(&path, text)?,
                 None => print!("{text}"),

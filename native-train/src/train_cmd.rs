@@ -6,6 +6,7 @@
 //! steps) are updated. The run folder gets `config.toml` (the resolved config) and
 //! `metrics.jsonl`.
 
+use crate::demonstrations::demonstration_noise_step;
 use std::io::Write;
 use std::path::Path;
 use std::time::Instant;
@@ -13,7 +14,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use dynadreamer_core::agent::pilot::{uses_psi, Driver, Pilot};
-use dynadreamer_core::agent::{Agent, AgentConfig, Demonstrations, ImaginationWeights};
+use dynadreamer_core::agent::{Agent, Demonstrations};
 use dynadreamer_core::egodyn::data::Dataset;
 use dynadreamer_core::egodyn::train::{Trainer, UpdateLosses};
 use dynadreamer_core::egodyn::{EgoDynConfig, EgoDynamics, Normaliser};
@@ -24,302 +25,20 @@ use dynadreamer_core::sim::expert::Expert;
 use dynadreamer_core::sim::privileged::privileged_features;
 use dynadreamer_core::util::standard_normal;
 use dynadreamer_core::wm::model::{
-    previous_hidden, ContextInput, WarmUp, WmBatch, WmConfig, WmLosses, WorldModel,
+    previous_hidden, ContextInput, WarmUp, WmBatch, WmLosses, WorldModel,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
-use crate::wm_cmd::SequenceSampler;
+use crate::config::TrainConfig;
+use crate::run_dir::{load_into, read_safetensors, read_state, write_safetensors, LoopState};
+use crate::sampler::SequenceSampler;
 
 /// The checkpoint file of the expert's actions at the demonstration steps.
 const DEMONSTRATIONS_FILE: &str = "demonstrations.safetensors";
 /// Pretraining updates between checkpoints (half an hour of pretraining is not redone).
 const PRETRAIN_CHECKPOINT_EVERY: usize = 250;
-/// Correlation time (s) of the demonstrations' noise, as `egodyn collect` uses.
-const DEMONSTRATION_NOISE_TIME: f64 = 0.25;
-
-/// One 0.1 s step of the demonstrations' Ornstein-Uhlenbeck noise on [throttle, steering]
-/// (stationary σ `sigma`, correlation time [`DEMONSTRATION_NOISE_TIME`]); `diag clone` draws
-/// its demonstrations with the same noise.
-pub(crate) fn demonstration_noise_step(drift: &mut [f64; 2], sigma: f64, rng: &mut ChaCha8Rng) {
-    let keep = (-dynadreamer_core::sim::chassis::STEP_DT / DEMONSTRATION_NOISE_TIME).exp();
-    let drive = (1.0 - keep * keep).sqrt();
-    for d in drift {
-        *d = keep * *d + drive * sigma * standard_normal(rng);
-    }
-}
-
-/// Everything a training run is: the loop's schedule and the three modules' configs.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct TrainConfig {
-    pub run: RunConfig,
-    pub wm: WmConfig,
-    pub egodyn: EgoDynConfig,
-    pub agent: AgentConfig,
-}
-
-fn one() -> usize {
-    1
-}
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RunConfig {
-    /// `urban` or `highway`.
-    pub scenario: String,
-    pub seed: u64,
-    /// Env-step budget.
-    pub env_steps: usize,
-    /// Steps of random, temporally smooth actions before the first update.
-    pub warmup_steps: usize,
-    /// Env steps per update of the three modules (the train ratio's inverse).
-    pub train_every: usize,
-    pub replay_capacity: usize,
-    /// Warm-up context K_ctx and horizon H of imagination.
-    pub imagination_context: usize,
-    pub imagination_horizon: usize,
-    /// Rollouts imagined from each start (≥ 1): each draws its own latents and actions, so the
-    /// actor and critic see that many times the imagined steps per world-model update.
-    #[serde(default = "one")]
-    pub imagination_repeats: usize,
-    /// At least this many imagination starts per update: beyond the batch's own windows,
-    /// K_ctx-step windows drawn uniformly from every replay step whose posterior sample a
-    /// world-model batch has seen ([`LatentCache`]). 0: the batch's windows only.
-    #[serde(default)]
-    pub imagination_starts: usize,
-    /// Of the `wm.batch` windows of each world-model update, this many end at the final
-    /// transition of a terminated episode drawn uniformly from the replay (the rest are drawn
-    /// as before; while the replay holds no terminated episode, all are). Departures and
-    /// collisions are a few tenths of a percent of the agent's steps, and uniform windows
-    /// leave the continuation head at their base rate (ĉ ≈ 0.996 at them after 1,700 online
-    /// updates), so leaving the lane costs nothing in imagination. 0: uniform windows only.
-    #[serde(default)]
-    pub terminal_windows: usize,
-    /// Updates between metric lines.
-    pub log_every: usize,
-    /// Env steps between checkpoints (written at the next episode boundary).
-    pub checkpoint_every: usize,
-    /// A folder written by `egodyn train`: the loop then uses that ego-dynamics module, frozen
-    /// (its own config and normalisation; the `egodyn` table is replaced by them), instead of
-    /// training one from scratch on the replay. Empty: from scratch.
-    #[serde(default)]
-    pub pretrained_egodyn: String,
-    /// The vehicles the agent drives in training: `train-pool` (the paper's 17 randomised
-    /// variants) or `scaled-pool` (half the draws also scaled geometrically,
-    /// `fleet::scaled_pool_vehicle`), the wider pool an identifier may be trained on.
-    #[serde(default = "train_pool")]
-    pub vehicles: String,
-    /// MoDem's demonstration-accelerated start (off in `paper` and `smoke`; configs written
-    /// before it read as off).
-    #[serde(default)]
-    pub demonstrations: DemonstrationConfig,
-}
-
-fn train_pool() -> String {
-    "train-pool".into()
-}
-
-/// MoDem's recipe (Hansen et al., ICLR 2023) with the privileged expert
-/// (`core::sim::expert`) as the demonstrator: expert-plus-noise episodes seed the replay in
-/// place of the random warm-up, the world model is pretrained on them alone while the actor is
-/// behaviour-cloned on [z_t, h_{t−1}] of the same batches, and a behaviour-cloning term on the
-/// demonstration steps of each online batch decays to zero. A deviation from the paper, listed
-/// in README's Design section; every field 0 is the paper's start.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DemonstrationConfig {
-    /// Env steps of demonstration episodes (the episode under way at the mark is finished);
-    /// they count towards `run.env_steps`. 0: the random warm-up.
-    pub steps: usize,
-    /// Largest stationary σ of the Ornstein-Uhlenbeck noise (correlation time 0.25 s) added to
-    /// the expert's steering and throttle; each episode draws its σ uniformly from [0, this],
-    /// so the replay holds clean driving and recoveries from perturbed states. The actor
-    /// clones the expert's own action, never the noise.
-    pub noise: f64,
-    /// World-model updates on the demonstrations alone, between the last demonstration and
-    /// the agent's first step.
-    pub pretrain_updates: usize,
-    /// Weight of the behaviour-cloning loss −log π(a_expert | z_t, h_{t−1}): one actor step
-    /// per pretraining update, then a term of the online actor loss on the batch's
-    /// demonstration steps, decaying linearly to `cloning_final_weight` over
-    /// `cloning_decay_updates` updates.
-    pub cloning_weight: f64,
-    pub cloning_decay_updates: usize,
-    /// The online cloning weight once the decay is over (configs written before it read 0).
-    #[serde(default)]
-    pub cloning_final_weight: f64,
-    /// DAgger (Ross et al., 2011), as "Learning by Cheating" (Chen et al., CoRL 2019) trains
-    /// its sensorimotor driver: the expert also labels every step the agent drives (its advice
-    /// leaves the traffic as it was, `Expert::advise`), so the cloning term covers the states
-    /// the agent reaches, not only the expert's. A further deviation; off unless set.
-    #[serde(default)]
-    pub relabel: bool,
-}
-
-impl DemonstrationConfig {
-    /// The `cpu` preset's recipe: 10,000 demonstration steps (about 90 episodes), 2,000
-    /// pretraining updates (about half an hour here), cloning decaying over 2,000 updates.
-    pub fn cpu() -> Self {
-        Self {
-            steps: 10_000,
-            noise: 0.3,
-            pretrain_updates: 2_000,
-            cloning_weight: 1.0,
-            cloning_decay_updates: 2_000,
-            cloning_final_weight: 0.0,
-            relabel: false,
-        }
-    }
-
-    /// The behaviour-cloning weight of online update `update` (counted from 0).
-    pub fn cloning_weight_at(&self, update: usize) -> f64 {
-        let left = match self.cloning_decay_updates {
-            0 => 0.0,
-            n => (1.0 - update as f64 / n as f64).max(0.0),
-        };
-        self.cloning_final_weight + (self.cloning_weight - self.cloning_final_weight) * left
-    }
-}
-
-impl TrainConfig {
-    pub fn preset(name: &str) -> Result<Self> {
-        let (wm, egodyn, agent) = match name {
-            "paper" => (
-                WmConfig::paper(),
-                EgoDynConfig::paper(),
-                AgentConfig::paper(),
-            ),
-            // The actor-critic settings the perfect-model check drives with
-            // (results/agent/README.md): a 10× learning rate, σ ≤ 0.5, DreamerV3's
-            // continuation-weighted imagination.
-            "cpu" => (
-                WmConfig::cpu(),
-                EgoDynConfig::cpu(),
-                AgentConfig {
-                    learning_rate: 3e-4,
-                    max_std: 0.5,
-                    imagination_weights: ImaginationWeights::Continuation,
-                    ..AgentConfig::cpu()
-                },
-            ),
-            "smoke" => (
-                WmConfig::smoke(),
-                EgoDynConfig::smoke(),
-                AgentConfig::smoke(),
-            ),
-            other => bail!("unknown preset `{other}`; choose paper, cpu or smoke"),
-        };
-        let run = match name {
-            "smoke" => RunConfig {
-                scenario: "urban".into(),
-                // Updates start once a warm-up episode is a sequence (24 steps) long, and the
-                // smoke tests need them before step 128. Urban episodes of random actions last
-                // 9-65 steps; the first 128 steps of seeds 1-5 hold one that long, and seed 0 has
-                // held none since the urban map gained its border junctions (its longest: 22).
-                seed: 1,
-                env_steps: 160,
-                warmup_steps: 96,
-                train_every: 16,
-                replay_capacity: 100_000,
-                imagination_context: 4,
-                imagination_horizon: 4,
-                imagination_repeats: 1,
-                imagination_starts: 0,
-                terminal_windows: 0,
-                log_every: 1,
-                checkpoint_every: 64,
-                pretrained_egodyn: String::new(),
-                vehicles: train_pool(),
-                demonstrations: DemonstrationConfig::default(),
-            },
-            _ => RunConfig {
-                scenario: "urban".into(),
-                seed: 0,
-                // The cpu recipe's 3 hours here: demonstrations, half an hour of pretraining,
-                // 4,500 online updates.
-                env_steps: if name == "paper" { 1_000_000 } else { 28_000 },
-                warmup_steps: 1024,
-                train_every: if name == "paper" { 1 } else { 4 },
-                replay_capacity: 100_000,
-                imagination_context: 8,
-                imagination_horizon: 16,
-                imagination_repeats: 1,
-                imagination_starts: if name == "paper" { 0 } else { 128 },
-                terminal_windows: 0,
-                log_every: 10,
-                checkpoint_every: 2_000,
-                pretrained_egodyn: String::new(),
-                vehicles: train_pool(),
-                demonstrations: if name == "paper" {
-                    DemonstrationConfig::default()
-                } else {
-                    DemonstrationConfig::cpu()
-                },
-            },
-        };
-        Ok(Self {
-            run,
-            wm,
-            egodyn,
-            agent,
-        })
-    }
-
-    pub fn to_toml(&self) -> Result<String> {
-        Ok(toml::to_string(self)?)
-    }
-
-    /// A config from TOML text; unknown keys are errors naming them.
-    pub fn from_toml(text: &str) -> Result<Self> {
-        toml::from_str(text).context("config")
-    }
-
-    /// Applies `key=value` overrides (`wm.layers=2`, `run.scenario="highway"`): see
-    /// [`with_overrides`].
-    pub fn with_overrides(&self, sets: &[String]) -> Result<Self> {
-        with_overrides(self, sets)
-    }
-}
-
-/// Applies `key=value` overrides to any config (dotted keys for nested tables): the key must
-/// exist and the value must have its type (an integer where a float is expected is fine).
-pub fn with_overrides<T>(config: &T, sets: &[String]) -> Result<T>
-where
-    T: Serialize + serde::de::DeserializeOwned,
-{
-    let mut root = toml::Value::try_from(config)?;
-    for set in sets {
-        let (key, raw) = set
-            .split_once('=')
-            .with_context(|| format!("`--set {set}`: expected key=value"))?;
-        let (key, raw) = (key.trim(), raw.trim());
-        let mut slot = &mut root;
-        for part in key.split('.') {
-            slot = slot
-                .as_table_mut()
-                .and_then(|t| t.get_mut(part))
-                .with_context(|| format!("unknown config key `{key}`"))?;
-        }
-        let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
-            .ok()
-            .and_then(|mut t| t.remove("v"))
-            .unwrap_or_else(|| toml::Value::String(raw.to_string()));
-        let value = match (&*slot, parsed) {
-            (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
-            (old, new) if std::mem::discriminant(old) == std::mem::discriminant(&new) => new,
-            (old, _) => bail!(
-                "config key `{key}` expects a {}, got `{raw}`",
-                old.type_str()
-            ),
-        };
-        *slot = value;
-    }
-    root.try_into().context("config after --set")
-}
-
-/// The world model's ψ source and the agent's inputs for a variant.
 /// What the loop reports at the end.
 #[derive(Clone, Debug, Serialize)]
 pub struct TrainSummary {
@@ -334,63 +53,6 @@ pub struct TrainSummary {
     pub seconds_wm: f64,
     pub seconds_agent: f64,
     pub mean_return_last_10: f64,
-}
-
-/// Everything of a run that is not a weight, a moment or the replay: counters, streams, the
-/// return normaliser, time spent (`checkpoint/state.json`).
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub(crate) struct LoopState {
-    pub(crate) env_steps: usize,
-    updates: usize,
-    /// Pretraining updates done (states written before MoDem's recipe read as 0).
-    #[serde(default)]
-    pretrain_updates: usize,
-    episode: u64,
-    returns: Vec<f64>,
-    noise: [f64; 2],
-    rng: ChaCha8Rng,
-    wm_rng: ChaCha8Rng,
-    actor_rng: ChaCha8Rng,
-    seconds: f64,
-    seconds_env: f64,
-    seconds_wm: f64,
-    seconds_agent: f64,
-    wm_adam_step: usize,
-    actor_adam_step: usize,
-    critic_adam_step: usize,
-    normaliser: dynadreamer_core::agent::returns::ReturnNormaliser,
-    agent_updates: usize,
-    /// The ego-dynamics trainer, once created: its config (with the scales it fixed), update
-    /// count, sampler stream and Adam step.
-    pub(crate) egodyn: Option<(EgoDynConfig, usize, ChaCha8Rng, usize)>,
-}
-
-fn write_safetensors(path: &Path, tensors: Vec<(String, Tensor)>) -> Result<()> {
-    let views: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, t)| (k.as_str(), t)).collect();
-    std::fs::write(path, safetensors::serialize(views, None)?)?;
-    Ok(())
-}
-
-pub(crate) fn read_safetensors(path: &Path) -> Result<std::collections::HashMap<String, Tensor>> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
-        .with_context(|| format!("{} is truncated or not safetensors", path.display()))
-}
-
-/// Sets every parameter of `params` from `tensors` (same names and shapes).
-fn load_into(params: &Params, tensors: &std::collections::HashMap<String, Tensor>) -> Result<()> {
-    for (name, var) in params.vars() {
-        let t = dynadreamer_core::nn::weight_named(tensors, &name)?;
-        if t.dims() != var.dims() {
-            bail!(
-                "checkpoint: `{name}` has shape {:?}, the model needs {:?}",
-                t.dims(),
-                var.dims()
-            );
-        }
-        var.set(t)?;
-    }
-    Ok(())
 }
 
 /// The modules a checkpoint saves.
@@ -460,13 +122,6 @@ struct Restored {
     replay: Dataset,
     egodyn: Option<Vec<u8>>,
     demonstration_labels: Vec<[f32; 2]>,
-}
-
-/// A checkpoint's `state.json`.
-pub(crate) fn read_state(dir: &Path) -> Result<LoopState> {
-    let state_path = dir.join("state.json");
-    serde_json::from_slice(&std::fs::read(&state_path)?)
-        .with_context(|| format!("{}: truncated or invalid", state_path.display()))
 }
 
 fn read_checkpoint(dir: &Path) -> Result<Restored> {
@@ -606,7 +261,7 @@ pub fn train(
     }
     let mut pretrained = match rc.pretrained_egodyn.as_str() {
         "" => None,
-        dir => Some(crate::egodyn_cmd::load_run(Path::new(dir))?.0),
+        dir => Some(crate::run_dir::load_egodyn_run(Path::new(dir))?.0),
     };
     let config = &match &pretrained {
         Some(model) => TrainConfig {
@@ -1188,7 +843,7 @@ fn world_model_step(
     let losses = wm.losses(&batch, wm_rng)?;
     let grads = losses.total.backward()?;
     let norm = grad_norm(wm_vars, &grads)?;
-    wm_opt.step_scaled(&grads, clip_scale(norm, crate::wm_cmd::WM_GRAD_CLIP))?;
+    wm_opt.step_scaled(&grads, clip_scale(norm, crate::sampler::WM_GRAD_CLIP))?;
     Ok(WmStep {
         starts,
         batch,

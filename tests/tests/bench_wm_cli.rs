@@ -1,5 +1,6 @@
 //! `dynadreamer bench wm` reports the fields the world-model issue names (smoke preset).
 
+use dynadreamer_train::config;
 use dynadreamer_train::wm_cmd;
 
 #[test]
@@ -37,9 +38,9 @@ fn bench_wm_reports_positive_figures() {
 
 #[test]
 fn analytic_flops_grow_with_the_preset() {
-    let smoke = wm_cmd::forward_flops(&wm_cmd::preset("smoke").unwrap());
-    let cpu = wm_cmd::forward_flops(&wm_cmd::preset("cpu").unwrap());
-    let paper = wm_cmd::forward_flops(&wm_cmd::preset("paper").unwrap());
+    let smoke = wm_cmd::forward_flops(&config::preset("smoke").unwrap());
+    let cpu = wm_cmd::forward_flops(&config::preset("cpu").unwrap());
+    let paper = wm_cmd::forward_flops(&config::preset("paper").unwrap());
     assert!(smoke < cpu && cpu < paper, "{smoke} {cpu} {paper}");
 }
 

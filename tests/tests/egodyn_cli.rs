@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use dynadreamer_core::egodyn::Variant;
 use dynadreamer_train::egodyn_cmd;
+use dynadreamer_train::run_dir;
 use serde_json::Value;
 
 fn scratch(name: &str) -> PathBuf {
@@ -21,15 +22,15 @@ fn collect_train_eval_writes_what_the_issue_names() {
     let data = dir.join("d.safetensors");
     let report = egodyn_cmd::collect_cmd(8, &data, 5, Some(64), None, "train-pool", 1.0).unwrap();
     assert_eq!(report.files.len(), 3);
-    let (eval, zero) = egodyn_cmd::eval_paths(&data);
+    let (eval, zero) = run_dir::eval_paths(&data);
     assert!(data.exists() && eval.exists() && zero.exists());
     // The zero-shot file holds only the two zero-shot vehicles, the others only training ones.
-    let zero_data = egodyn_cmd::load_data(&zero).unwrap();
+    let zero_data = run_dir::load_data(&zero).unwrap();
     assert!(zero_data
         .episodes
         .iter()
         .all(|e| e.vehicle == "Fusorosa" || e.vehicle == "Microlino"));
-    let train_data = egodyn_cmd::load_data(&data).unwrap();
+    let train_data = run_dir::load_data(&data).unwrap();
     // The BEV of every step is recorded for the world model, and rewards beside it.
     assert_eq!(train_data.frame_size, 64);
     assert_eq!(train_data.frames.len(), train_data.len() * 64 * 64 * 3);
@@ -122,12 +123,12 @@ fn the_scaled_pool_fills_the_training_file_only() {
     let data = dir.join("s.safetensors");
     egodyn_cmd::collect_cmd(3, &data, 2, None, None, "scaled-pool", 1.0).unwrap();
     let names = |path: &std::path::Path| -> Vec<String> {
-        let d = egodyn_cmd::load_data(path).unwrap();
+        let d = run_dir::load_data(path).unwrap();
         d.episodes.into_iter().map(|e| e.vehicle).collect()
     };
     let train = names(&data);
     assert!(train.iter().any(|v| v.contains('*')), "{train:?}");
-    let (eval, zero) = egodyn_cmd::eval_paths(&data);
+    let (eval, zero) = run_dir::eval_paths(&data);
     for path in [eval, zero] {
         let held_out = names(&path);
         assert!(held_out.iter().all(|v| !v.contains('*')), "{held_out:?}");
@@ -150,11 +151,11 @@ fn bad_inputs_are_clear_errors() {
         assert!(format!("{err:#}").contains("--noise"), "{err:#}");
     }
     assert!(!pool.exists());
-    let missing = egodyn_cmd::load_data(&dir.join("nope.safetensors")).unwrap_err();
+    let missing = run_dir::load_data(&dir.join("nope.safetensors")).unwrap_err();
     assert!(format!("{missing:#}").contains("nope.safetensors"));
     let broken = dir.join("broken.safetensors");
     std::fs::write(&broken, b"not a safetensors file").unwrap();
-    let err = egodyn_cmd::load_data(&broken).unwrap_err();
+    let err = run_dir::load_data(&broken).unwrap_err();
     assert!(format!("{err:#}").contains("ego-dynamics data"), "{err:#}");
     let err = egodyn_cmd::train_cmd(
         std::slice::from_ref(&broken),

@@ -1,7 +1,8 @@
 //! `dynadreamer train`: typed `--set` overrides that reject unknown keys, and a smoke run that
 //! writes its run folder.
 
-use dynadreamer_train::train_cmd::{train, TrainConfig};
+use dynadreamer_train::config::TrainConfig;
+use dynadreamer_train::train_cmd::train;
 
 #[test]
 fn overrides_are_typed_and_unknown_keys_are_named() {
@@ -386,14 +387,14 @@ fn a_pretrained_ego_dynamics_module_is_used_frozen() {
     .unwrap();
     let counts: Vec<usize> = report.files.iter().map(|f| f.1).collect();
     assert_eq!(counts, [3, 1, 1], "{report:?}");
-    let read = |path: &std::path::Path| dynadreamer_train::egodyn_cmd::load_data(path).unwrap();
+    let read = |path: &std::path::Path| dynadreamer_train::run_dir::load_data(path).unwrap();
     let driven = read(&agent_data);
     assert!(
         driven.episodes.iter().all(|e| e.len > 1),
         "{:?}",
         driven.episodes
     );
-    let (_, zero_path) = dynadreamer_train::egodyn_cmd::eval_paths(&agent_data);
+    let (_, zero_path) = dynadreamer_train::run_dir::eval_paths(&agent_data);
     let zero = read(&zero_path);
     assert!(["Fusorosa", "Microlino"].contains(&zero.episodes[0].vehicle.as_str()));
     let again = dir.join("again.safetensors");
@@ -462,7 +463,7 @@ fn a_pretrained_ego_dynamics_module_is_used_frozen() {
         phases.last().map(String::as_str),
         Some("\"imagination encoder\"")
     );
-    let (loaded, _) = dynadreamer_train::egodyn_cmd::load_run(&both_dir).unwrap();
+    let (loaded, _) = dynadreamer_train::run_dir::load_egodyn_run(&both_dir).unwrap();
     assert!(loaded.imagination.is_some());
     // `egodyn distil` adds one to a trained module, and refuses to change its networks.
     let distilled = dir.join("egodyn-distilled");
@@ -486,7 +487,7 @@ fn a_pretrained_ego_dynamics_module_is_used_frozen() {
     .unwrap();
     assert_eq!(info.config.imagination_updates, 2);
     assert_eq!(info.config.imagination_learning_rate, 1e-3);
-    let (loaded, _) = dynadreamer_train::egodyn_cmd::load_run(&distilled).unwrap();
+    let (loaded, _) = dynadreamer_train::run_dir::load_egodyn_run(&distilled).unwrap();
     assert!(loaded.imagination.is_some());
 
     // A folder without weights is an error naming it.
@@ -780,7 +781,7 @@ fn relabelling_labels_every_step_the_agent_drives() {
 /// over `cloning_decay_updates` updates, then stays; without a decay it is the final weight.
 #[test]
 fn cloning_weight_decays_to_its_final_value() {
-    use dynadreamer_train::train_cmd::DemonstrationConfig;
+    use dynadreamer_train::config::DemonstrationConfig;
     let c = DemonstrationConfig {
         steps: 100,
         cloning_weight: 1.0,

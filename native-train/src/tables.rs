@@ -1,5 +1,5 @@
-//! `dynadreamer tables --runs DIR...`: the evaluated runs' `eval.json` as markdown tables shaped
-//! like the paper's: Table tab:main_results (S1/S2/S3 success, collision, out-of-lane, timeout,
+//! The markdown report of evaluated runs (`dynadreamer tables --runs DIR...`, and
+//! `eval`'s eval.md): their `eval.json` as markdown tables shaped like the paper's: Table tab:main_results (S1/S2/S3 success, collision, out-of-lane, timeout,
 //! reward), Table tab:bev (KL, PSNR, MAE pooled over S2+S3), Fig. fig:driving_metrics (driving
 //! quality, pooled), Table tab:lowdim_zeroshot (ego-state MAE pooled), Table tab:param_summary
 //! (θ̂ pooled) and Table tab:param_detail (θ̂ per parameter on S1). The paper's own DynaDreamer
@@ -10,7 +10,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 
-use crate::eval_cmd::{ConditionMetrics, EvalReport};
+use crate::eval_report::{ConditionMetrics, EvalReport};
 
 /// The paper's Table tab:main_results rows: (scenario, method, [S1, S2, S3] × [succ, coll, ool,
 /// t.o., reward]).

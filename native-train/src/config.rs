@@ -1,0 +1,287 @@
+//! The configs of a training run and how the command line changes them: [`TrainConfig`] (with
+//! [`RunConfig`] and MoDem's [`DemonstrationConfig`]) and its presets, `--set key=value`
+//! overrides of any config ([`with_overrides`]), and the world model's presets ([`preset`]).
+
+use anyhow::{bail, Context, Result};
+use dynadreamer_core::agent::{AgentConfig, ImaginationWeights};
+use dynadreamer_core::egodyn::EgoDynConfig;
+use dynadreamer_core::wm::model::WmConfig;
+use serde::{Deserialize, Serialize};
+
+/// Everything a training run is: the loop's schedule and the three modules' configs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub run: RunConfig,
+    pub wm: WmConfig,
+    pub egodyn: EgoDynConfig,
+    pub agent: AgentConfig,
+}
+
+fn one() -> usize {
+    1
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// `urban` or `highway`.
+    pub scenario: String,
+    pub seed: u64,
+    /// Env-step budget.
+    pub env_steps: usize,
+    /// Steps of random, temporally smooth actions before the first update.
+    pub warmup_steps: usize,
+    /// Env steps per update of the three modules (the train ratio's inverse).
+    pub train_every: usize,
+    pub replay_capacity: usize,
+    /// Warm-up context K_ctx and horizon H of imagination.
+    pub imagination_context: usize,
+    pub imagination_horizon: usize,
+    /// Rollouts imagined from each start (≥ 1): each draws its own latents and actions, so the
+    /// actor and critic see that many times the imagined steps per world-model update.
+    #[serde(default = "one")]
+    pub imagination_repeats: usize,
+    /// At least this many imagination starts per update: beyond the batch's own windows,
+    /// K_ctx-step windows drawn uniformly from every replay step whose posterior sample a
+    /// world-model batch has seen ([`LatentCache`]). 0: the batch's windows only.
+    #[serde(default)]
+    pub imagination_starts: usize,
+    /// Of the `wm.batch` windows of each world-model update, this many end at the final
+    /// transition of a terminated episode drawn uniformly from the replay (the rest are drawn
+    /// as before; while the replay holds no terminated episode, all are). Departures and
+    /// collisions are a few tenths of a percent of the agent's steps, and uniform windows
+    /// leave the continuation head at their base rate (ĉ ≈ 0.996 at them after 1,700 online
+    /// updates), so leaving the lane costs nothing in imagination. 0: uniform windows only.
+    #[serde(default)]
+    pub terminal_windows: usize,
+    /// Updates between metric lines.
+    pub log_every: usize,
+    /// Env steps between checkpoints (written at the next episode boundary).
+    pub checkpoint_every: usize,
+    /// A folder written by `egodyn train`: the loop then uses that ego-dynamics module, frozen
+    /// (its own config and normalisation; the `egodyn` table is replaced by them), instead of
+    /// training one from scratch on the replay. Empty: from scratch.
+    #[serde(default)]
+    pub pretrained_egodyn: String,
+    /// The vehicles the agent drives in training: `train-pool` (the paper's 17 randomised
+    /// variants) or `scaled-pool` (half the draws also scaled geometrically,
+    /// `fleet::scaled_pool_vehicle`), the wider pool an identifier may be trained on.
+    #[serde(default = "train_pool")]
+    pub vehicles: String,
+    /// MoDem's demonstration-accelerated start (off in `paper` and `smoke`; configs written
+    /// before it read as off).
+    #[serde(default)]
+    pub demonstrations: DemonstrationConfig,
+}
+
+fn train_pool() -> String {
+    "train-pool".into()
+}
+
+/// MoDem's recipe (Hansen et al., ICLR 2023) with the privileged expert
+/// (`core::sim::expert`) as the demonstrator: expert-plus-noise episodes seed the replay in
+/// place of the random warm-up, the world model is pretrained on them alone while the actor is
+/// behaviour-cloned on [z_t, h_{t−1}] of the same batches, and a behaviour-cloning term on the
+/// demonstration steps of each online batch decays to zero. A deviation from the paper, listed
+/// in README's Design section; every field 0 is the paper's start.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DemonstrationConfig {
+    /// Env steps of demonstration episodes (the episode under way at the mark is finished);
+    /// they count towards `run.env_steps`. 0: the random warm-up.
+    pub steps: usize,
+    /// Largest stationary σ of the Ornstein-Uhlenbeck noise (correlation time 0.25 s) added to
+    /// the expert's steering and throttle; each episode draws its σ uniformly from [0, this],
+    /// so the replay holds clean driving and recoveries from perturbed states. The actor
+    /// clones the expert's own action, never the noise.
+    pub noise: f64,
+    /// World-model updates on the demonstrations alone, between the last demonstration and
+    /// the agent's first step.
+    pub pretrain_updates: usize,
+    /// Weight of the behaviour-cloning loss −log π(a_expert | z_t, h_{t−1}): one actor step
+    /// per pretraining update, then a term of the online actor loss on the batch's
+    /// demonstration steps, decaying linearly to `cloning_final_weight` over
+    /// `cloning_decay_updates` updates.
+    pub cloning_weight: f64,
+    pub cloning_decay_updates: usize,
+    /// The online cloning weight once the decay is over (configs written before it read 0).
+    #[serde(default)]
+    pub cloning_final_weight: f64,
+    /// DAgger (Ross et al., 2011), as "Learning by Cheating" (Chen et al., CoRL 2019) trains
+    /// its sensorimotor driver: the expert also labels every step the agent drives (its advice
+    /// leaves the traffic as it was, `Expert::advise`), so the cloning term covers the states
+    /// the agent reaches, not only the expert's. A further deviation; off unless set.
+    #[serde(default)]
+    pub relabel: bool,
+}
+
+impl DemonstrationConfig {
+    /// The `cpu` preset's recipe: 10,000 demonstration steps (about 90 episodes), 2,000
+    /// pretraining updates (about half an hour here), cloning decaying over 2,000 updates.
+    pub fn cpu() -> Self {
+        Self {
+            steps: 10_000,
+            noise: 0.3,
+            pretrain_updates: 2_000,
+            cloning_weight: 1.0,
+            cloning_decay_updates: 2_000,
+            cloning_final_weight: 0.0,
+            relabel: false,
+        }
+    }
+
+    /// The behaviour-cloning weight of online update `update` (counted from 0).
+    pub fn cloning_weight_at(&self, update: usize) -> f64 {
+        let left = match self.cloning_decay_updates {
+            0 => 0.0,
+            n => (1.0 - update as f64 / n as f64).max(0.0),
+        };
+        self.cloning_final_weight + (self.cloning_weight - self.cloning_final_weight) * left
+    }
+}
+
+impl TrainConfig {
+    pub fn preset(name: &str) -> Result<Self> {
+        let (wm, egodyn, agent) = match name {
+            "paper" => (
+                WmConfig::paper(),
+                EgoDynConfig::paper(),
+                AgentConfig::paper(),
+            ),
+            // The actor-critic settings the perfect-model check drives with
+            // (results/agent/README.md): a 10× learning rate, σ ≤ 0.5, DreamerV3's
+            // continuation-weighted imagination.
+            "cpu" => (
+                WmConfig::cpu(),
+                EgoDynConfig::cpu(),
+                AgentConfig {
+                    learning_rate: 3e-4,
+                    max_std: 0.5,
+                    imagination_weights: ImaginationWeights::Continuation,
+                    ..AgentConfig::cpu()
+                },
+            ),
+            "smoke" => (
+                WmConfig::smoke(),
+                EgoDynConfig::smoke(),
+                AgentConfig::smoke(),
+            ),
+            other => bail!("unknown preset `{other}`; choose paper, cpu or smoke"),
+        };
+        let run = match name {
+            "smoke" => RunConfig {
+                scenario: "urban".into(),
+                // Updates start once a warm-up episode is a sequence (24 steps) long, and the
+                // smoke tests need them before step 128. Urban episodes of random actions last
+                // 9-65 steps; the first 128 steps of seeds 1-5 hold one that long, and seed 0 has
+                // held none since the urban map gained its border junctions (its longest: 22).
+                seed: 1,
+                env_steps: 160,
+                warmup_steps: 96,
+                train_every: 16,
+                replay_capacity: 100_000,
+                imagination_context: 4,
+                imagination_horizon: 4,
+                imagination_repeats: 1,
+                imagination_starts: 0,
+                terminal_windows: 0,
+                log_every: 1,
+                checkpoint_every: 64,
+                pretrained_egodyn: String::new(),
+                vehicles: train_pool(),
+                demonstrations: DemonstrationConfig::default(),
+            },
+            _ => RunConfig {
+                scenario: "urban".into(),
+                seed: 0,
+                // The cpu recipe's 3 hours here: demonstrations, half an hour of pretraining,
+                // 4,500 online updates.
+                env_steps: if name == "paper" { 1_000_000 } else { 28_000 },
+                warmup_steps: 1024,
+                train_every: if name == "paper" { 1 } else { 4 },
+                replay_capacity: 100_000,
+                imagination_context: 8,
+                imagination_horizon: 16,
+                imagination_repeats: 1,
+                imagination_starts: if name == "paper" { 0 } else { 128 },
+                terminal_windows: 0,
+                log_every: 10,
+                checkpoint_every: 2_000,
+                pretrained_egodyn: String::new(),
+                vehicles: train_pool(),
+                demonstrations: if name == "paper" {
+                    DemonstrationConfig::default()
+                } else {
+                    DemonstrationConfig::cpu()
+                },
+            },
+        };
+        Ok(Self {
+            run,
+            wm,
+            egodyn,
+            agent,
+        })
+    }
+
+    pub fn to_toml(&self) -> Result<String> {
+        Ok(toml::to_string(self)?)
+    }
+
+    /// A config from TOML text; unknown keys are errors naming them.
+    pub fn from_toml(text: &str) -> Result<Self> {
+        toml::from_str(text).context("config")
+    }
+
+    /// Applies `key=value` overrides (`wm.layers=2`, `run.scenario="highway"`): see
+    /// [`with_overrides`].
+    pub fn with_overrides(&self, sets: &[String]) -> Result<Self> {
+        with_overrides(self, sets)
+    }
+}
+
+/// Applies `key=value` overrides to any config (dotted keys for nested tables): the key must
+/// exist and the value must have its type (an integer where a float is expected is fine).
+pub fn with_overrides<T>(config: &T, sets: &[String]) -> Result<T>
+where
+    T: Serialize + serde::de::DeserializeOwned,
+{
+    let mut root = toml::Value::try_from(config)?;
+    for set in sets {
+        let (key, raw) = set
+            .split_once('=')
+            .with_context(|| format!("`--set {set}`: expected key=value"))?;
+        let (key, raw) = (key.trim(), raw.trim());
+        let mut slot = &mut root;
+        for part in key.split('.') {
+            slot = slot
+                .as_table_mut()
+                .and_then(|t| t.get_mut(part))
+                .with_context(|| format!("unknown config key `{key}`"))?;
+        }
+        let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+        let value = match (&*slot, parsed) {
+            (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
+            (old, new) if std::mem::discriminant(old) == std::mem::discriminant(&new) => new,
+            (old, _) => bail!(
+                "config key `{key}` expects a {}, got `{raw}`",
+                old.type_str()
+            ),
+        };
+        *slot = value;
+    }
+    root.try_into().context("config after --set")
+}
+
+pub fn preset(name: &str) -> Result<WmConfig> {
+    Ok(match name {
+        "paper" => WmConfig::paper(),
+        "cpu" => WmConfig::cpu(),
+        "smoke" => WmConfig::smoke(),
+        other => anyhow::bail!("unknown preset `{other}`; choose paper, cpu or smoke"),
+    })
+}
