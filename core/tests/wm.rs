@@ -989,3 +989,94 @@ fn privileged_head_learns_its_targets_and_leaves_the_rest_of_the_model_as_it_was
         "{err}"
     );
 }
+
+/// With `imagined_lane_exit`, each imagined step's continuation is the head's ĉ times the
+/// simulator's lane rule on the privileged head's reading of the state the action leads into,
+/// [z_{t+1}, h_t]; every latent, reward and hidden state is drawn as without it.
+#[test]
+fn imagined_lane_exit_multiplies_the_continuation_by_the_lane_rule_on_the_next_state() {
+    use dynadreamer_core::wm::model::{ContextInput, WarmUp, WmConfig, WmVariant, WorldModel};
+    let plain = WmConfig {
+        variant: WmVariant::Storm,
+        privileged_weight: 1.0,
+        ..WmConfig::smoke()
+    };
+    let ruled = WmConfig {
+        imagined_lane_exit: true,
+        ..plain.clone()
+    };
+    // One store: both models hold the same weights.
+    let params = Params::seeded(11, &Device::Cpu);
+    let free = WorldModel::new(&params, plain.clone()).unwrap();
+    let lane = WorldModel::new(&params, ruled).unwrap();
+    // An untrained head's last layer starts at zero (every reading 0, inside the lane): random
+    // weights spread its readings across the limit.
+    let last = &params.vars()["privileged_head.l1.weight"];
+    last.set(&randn(last.dims(), 51).affine(2.0, 0.0).unwrap())
+        .unwrap();
+    let (b, k, horizon) = (4, 4, 6);
+    let frames = bev_batch(64, b * k).reshape((b, k, 3, 64, 64)).unwrap();
+    let actions = randn(&[b, k, 2], 50);
+    let run = |wm: &WorldModel| {
+        wm.imagine(
+            WarmUp {
+                context: ContextInput::Frames(&frames),
+                actions: &actions,
+                psi: None,
+            },
+            horizon,
+            &mut ChaCha8Rng::seed_from_u64(3),
+            |h, _z| h.narrow(1, 0, 2).unwrap().tanh(),
+            |psi, _a, _alive| Ok(psi.clone()),
+        )
+        .unwrap()
+    };
+    let (a, c) = (run(&free), run(&lane));
+    let rows = |x: &Tensor| x.to_vec1::<f32>().unwrap();
+    let (mut inside_count, mut outside_count) = (0, 0);
+    for t in 0..horizon {
+        assert_eq!(
+            a.latents[t].to_vec2::<f32>().unwrap(),
+            c.latents[t].to_vec2::<f32>().unwrap()
+        );
+        assert_eq!(rows(&a.rewards[t]), rows(&c.rewards[t]));
+        let (z_next, h_next) = if t + 1 < horizon {
+            (&a.latents[t + 1], &a.hidden[t + 1])
+        } else {
+            (&a.final_latent, &a.final_hidden)
+        };
+        let read = free
+            .privileged(&Tensor::cat(&[z_next, h_next], 1).unwrap())
+            .unwrap()
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        let (plain_c, ruled_c) = (rows(&a.continues[t]), rows(&c.continues[t]));
+        for i in 0..b {
+            let inside = read[i][0].abs() <= 1.0;
+            inside_count += usize::from(inside);
+            outside_count += usize::from(!inside);
+            let expected = if inside { plain_c[i] } else { 0.0 };
+            assert_eq!(ruled_c[i], expected, "step {t}, sample {i}");
+        }
+    }
+    assert!(
+        inside_count > 0 && outside_count > 0,
+        "the check needs readings on both sides of the limit: {inside_count} inside, {outside_count} outside"
+    );
+    // The rule reads the head: without one it is refused, naming both settings.
+    let err = WorldModel::new(
+        &Params::seeded(1, &Device::Cpu),
+        WmConfig {
+            imagined_lane_exit: true,
+            ..WmConfig::smoke()
+        },
+    )
+    .err()
+    .expect("no head")
+    .to_string();
+    assert!(
+        err.contains("imagined_lane_exit") && err.contains("privileged_weight"),
+        "{err}"
+    );
+}

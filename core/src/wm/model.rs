@@ -85,6 +85,13 @@ pub struct WmConfig {
     /// after [z_t, h_{t−1}]; needs `privileged_weight` > 0.
     #[serde(default)]
     pub actor_reads_privileged: bool,
+    /// Imagination applies the simulator's out-of-lane rule to the privileged head's reading of
+    /// each imagined state: ĉ_t is multiplied by 1[|ŝ_lat(z_{t+1}, h_t)| ≤ 1], the lateral
+    /// deviation in units of the limit (`sim::privileged`), as MBPO (Janner et al., 2019)
+    /// applies its tasks' known termination functions to predicted states. The continuation
+    /// head alone misses departures (ĉ ≈ 0.98-0.996 at them). Needs `privileged_weight` > 0.
+    #[serde(default)]
+    pub imagined_lane_exit: bool,
 }
 
 impl WmConfig {
@@ -112,6 +119,7 @@ impl WmConfig {
             reward_bins: 255,
             privileged_weight: 0.0,
             actor_reads_privileged: false,
+            imagined_lane_exit: false,
         }
     }
 
@@ -275,6 +283,11 @@ pub struct WorldModel {
 
 impl WorldModel {
     pub fn new(p: &Params, config: WmConfig) -> Result<Self> {
+        if config.imagined_lane_exit && config.privileged_weight <= 0.0 {
+            return Err(candle_core::Error::Msg(
+                "world model: wm.imagined_lane_exit reads the privileged head (wm.privileged_weight > 0)".into(),
+            ));
+        }
         if config.actor_reads_privileged && config.privileged_weight <= 0.0 {
             return Err(candle_core::Error::Msg(
                 "world model: wm.actor_reads_privileged needs a privileged head (wm.privileged_weight > 0)".into(),
@@ -395,6 +408,24 @@ impl WorldModel {
         self.privileged_head
             .as_ref()
             .map(|head| head.forward(features))
+    }
+
+    /// 1 where the privileged head reads the state of z_t (B, latent) after h_{t−1} (B, width)
+    /// inside the lane, |lateral deviation| ≤ the out-of-lane limit, else 0 (B); None without
+    /// `imagined_lane_exit`.
+    pub fn inside_lane(&self, z: &Tensor, h: &Tensor) -> Option<Result<Tensor>> {
+        let head = self
+            .privileged_head
+            .as_ref()
+            .filter(|_| self.config.imagined_lane_exit)?;
+        Some((|| {
+            let read = head.forward(&Tensor::cat(&[z, h], D::Minus1)?)?;
+            read.narrow(D::Minus1, 0, 1)?
+                .squeeze(D::Minus1)?
+                .abs()?
+                .le(1.0)?
+                .to_dtype(z.dtype())
+        })())
     }
 
     /// The actor's and critic's input from z_t (…, latent) and h_{t−1} (…, width): [z_t, h_{t−1}],
@@ -665,15 +696,17 @@ impl WorldModel {
             final_hidden: h.clone(),
             final_latent: Tensor::zeros((b, c.latent()), candle_core::DType::F32, &device)?,
         };
+        let sample_prior = |h: &Tensor, rng: &mut ChaCha8Rng| -> Result<Tensor> {
+            Ok(straight_through_sample(&self.prior(h)?, rng)?
+                .reshape((b, c.latent()))?
+                .detach())
+        };
+        let mut z = sample_prior(&h, rng)?;
         for _ in 0..horizon {
             if let Some(p) = &psi_t {
                 psi_t =
                     Some(next_psi(p, &previous_action, &previous_alive.unsqueeze(1)?)?.detach());
             }
-            let prior = self.prior(&h)?;
-            let z = straight_through_sample(&prior, rng)?
-                .reshape((b, c.latent()))?
-                .detach();
             let action = policy(&h, &z)?.detach();
             out.hidden.push(h.clone());
             out.latents.push(z.clone());
@@ -685,9 +718,15 @@ impl WorldModel {
                 .sequence(&token, token_psi.as_ref(), &mut cache)?
                 .squeeze(1)?
                 .detach();
+            // z_{t+1} is drawn here rather than at the next step's top (the same draws in the
+            // same order), so the lane rule can read the state the action leads into.
+            let z_next = sample_prior(&h, rng)?;
             let cont = match outcomes {
                 Outcomes::Predict => {
-                    let (reward, cont) = self.reward_and_continue(&h)?;
+                    let (reward, mut cont) = self.reward_and_continue(&h)?;
+                    if let Some(inside) = self.inside_lane(&z_next, &h) {
+                        cont = cont.mul(&inside?)?;
+                    }
                     out.rewards.push(reward.detach());
                     out.continues.push(cont.detach());
                     Some(cont)
@@ -700,10 +739,9 @@ impl WorldModel {
             if let Some(cont) = cont {
                 alive = alive.mul(&cont.ge(0.5)?.to_dtype(candle_core::DType::F32)?)?;
             }
+            z = z_next;
         }
-        out.final_latent = straight_through_sample(&self.prior(&h)?, rng)?
-            .reshape((b, c.latent()))?
-            .detach();
+        out.final_latent = z;
         out.final_hidden = h;
         Ok(out)
     }
