@@ -990,19 +990,20 @@ fn privileged_head_learns_its_targets_and_leaves_the_rest_of_the_model_as_it_was
     );
 }
 
-/// With `imagined_lane_exit`, each imagined step's continuation is the head's ĉ times the
+/// With `imagined_lane_limit`, each imagined step's continuation is the head's ĉ times the
 /// simulator's lane rule on the privileged head's reading of the state the action leads into,
 /// [z_{t+1}, h_t]; every latent, reward and hidden state is drawn as without it.
 #[test]
-fn imagined_lane_exit_multiplies_the_continuation_by_the_lane_rule_on_the_next_state() {
+fn imagined_lane_limit_multiplies_the_continuation_by_the_lane_rule_on_the_next_state() {
     use dynadreamer_core::wm::model::{ContextInput, WarmUp, WmConfig, WmVariant, WorldModel};
     let plain = WmConfig {
         variant: WmVariant::Storm,
         privileged_weight: 1.0,
         ..WmConfig::smoke()
     };
+    let limit = 0.8;
     let ruled = WmConfig {
-        imagined_lane_exit: true,
+        imagined_lane_limit: limit,
         ..plain.clone()
     };
     // One store: both models hold the same weights.
@@ -1053,7 +1054,7 @@ fn imagined_lane_exit_multiplies_the_continuation_by_the_lane_rule_on_the_next_s
             .unwrap();
         let (plain_c, ruled_c) = (rows(&a.continues[t]), rows(&c.continues[t]));
         for i in 0..b {
-            let inside = read[i][0].abs() <= 1.0;
+            let inside = read[i][0].abs() <= limit as f32;
             inside_count += usize::from(inside);
             outside_count += usize::from(!inside);
             let expected = if inside { plain_c[i] } else { 0.0 };
@@ -1068,7 +1069,7 @@ fn imagined_lane_exit_multiplies_the_continuation_by_the_lane_rule_on_the_next_s
     let err = WorldModel::new(
         &Params::seeded(1, &Device::Cpu),
         WmConfig {
-            imagined_lane_exit: true,
+            imagined_lane_limit: 1.0,
             ..WmConfig::smoke()
         },
     )
@@ -1076,7 +1077,18 @@ fn imagined_lane_exit_multiplies_the_continuation_by_the_lane_rule_on_the_next_s
     .expect("no head")
     .to_string();
     assert!(
-        err.contains("imagined_lane_exit") && err.contains("privileged_weight"),
+        err.contains("imagined_lane_limit") && err.contains("privileged_weight"),
         "{err}"
     );
+    let err = WorldModel::new(
+        &Params::seeded(1, &Device::Cpu),
+        WmConfig {
+            imagined_lane_limit: f64::NAN,
+            ..plain.clone()
+        },
+    )
+    .err()
+    .expect("not a number")
+    .to_string();
+    assert!(err.contains("imagined_lane_limit"), "{err}");
 }

@@ -85,13 +85,14 @@ pub struct WmConfig {
     /// after [z_t, h_{t−1}]; needs `privileged_weight` > 0.
     #[serde(default)]
     pub actor_reads_privileged: bool,
-    /// Imagination applies the simulator's out-of-lane rule to the privileged head's reading of
-    /// each imagined state: ĉ_t is multiplied by 1[|ŝ_lat(z_{t+1}, h_t)| ≤ 1], the lateral
-    /// deviation in units of the limit (`sim::privileged`), as MBPO (Janner et al., 2019)
-    /// applies its tasks' known termination functions to predicted states. The continuation
-    /// head alone misses departures (ĉ ≈ 0.98-0.996 at them). Needs `privileged_weight` > 0.
+    /// Imagination applies an out-of-lane rule to the privileged head's reading of each
+    /// imagined state: ĉ_t is multiplied by 1[|ŝ_lat(z_{t+1}, h_t)| ≤ this], the lateral
+    /// deviation in units of the simulator's limit (`sim::privileged`; 1 is the simulator's own
+    /// rule, below 1 a tighter lane), as MBPO (Janner et al., 2019) applies its tasks' known
+    /// termination functions to predicted states. The continuation head alone misses departures
+    /// (ĉ ≈ 0.95-0.996 at them). 0: off. Needs `privileged_weight` > 0.
     #[serde(default)]
-    pub imagined_lane_exit: bool,
+    pub imagined_lane_limit: f64,
 }
 
 impl WmConfig {
@@ -119,7 +120,7 @@ impl WmConfig {
             reward_bins: 255,
             privileged_weight: 0.0,
             actor_reads_privileged: false,
-            imagined_lane_exit: false,
+            imagined_lane_limit: 0.0,
         }
     }
 
@@ -283,9 +284,15 @@ pub struct WorldModel {
 
 impl WorldModel {
     pub fn new(p: &Params, config: WmConfig) -> Result<Self> {
-        if config.imagined_lane_exit && config.privileged_weight <= 0.0 {
+        let limit = config.imagined_lane_limit;
+        if !(limit >= 0.0 && limit.is_finite()) {
+            return Err(candle_core::Error::Msg(format!(
+                "world model: wm.imagined_lane_limit {limit} must be finite and ≥ 0"
+            )));
+        }
+        if limit > 0.0 && config.privileged_weight <= 0.0 {
             return Err(candle_core::Error::Msg(
-                "world model: wm.imagined_lane_exit reads the privileged head (wm.privileged_weight > 0)".into(),
+                "world model: wm.imagined_lane_limit reads the privileged head (wm.privileged_weight > 0)".into(),
             ));
         }
         if config.actor_reads_privileged && config.privileged_weight <= 0.0 {
@@ -411,19 +418,17 @@ impl WorldModel {
     }
 
     /// 1 where the privileged head reads the state of z_t (B, latent) after h_{t−1} (B, width)
-    /// inside the lane, |lateral deviation| ≤ the out-of-lane limit, else 0 (B); None without
-    /// `imagined_lane_exit`.
+    /// inside the lane, |lateral deviation| ≤ `imagined_lane_limit` × the simulator's limit,
+    /// else 0 (B); None without the rule.
     pub fn inside_lane(&self, z: &Tensor, h: &Tensor) -> Option<Result<Tensor>> {
-        let head = self
-            .privileged_head
-            .as_ref()
-            .filter(|_| self.config.imagined_lane_exit)?;
+        let limit = self.config.imagined_lane_limit;
+        let head = self.privileged_head.as_ref().filter(|_| limit > 0.0)?;
         Some((|| {
             let read = head.forward(&Tensor::cat(&[z, h], D::Minus1)?)?;
             read.narrow(D::Minus1, 0, 1)?
                 .squeeze(D::Minus1)?
                 .abs()?
-                .le(1.0)?
+                .le(limit)?
                 .to_dtype(z.dtype())
         })())
     }
