@@ -2,11 +2,13 @@
 //! natively on one thread, with the milliseconds of each tick's phases. The same code runs in
 //! the page's worker, so this says where a tick's time goes before a browser is opened.
 
+use crate::cli_choices::{Driver, Scenario};
 use crate::run_dir::load_export;
 use std::path::Path;
 use std::time::Instant;
 
 use anyhow::Result;
+use clap::builder::{EnumValueParser, TypedValueParser};
 use dynadreamer_core::demo::{DriverChoice, Session, TickTiming};
 use dynadreamer_core::metrics::relative_errors;
 use dynadreamer_core::sim::fleet::Theta;
@@ -72,7 +74,8 @@ impl ThetaErrors {
 /// What `bench demo` runs.
 #[derive(clap::Args, Clone, Debug)]
 pub struct DemoRun {
-    #[arg(long, default_value = "urban")]
+    #[arg(long, default_value = "urban",
+          value_parser = EnumValueParser::<Scenario>::new().map(|s| s.as_str().to_owned()))]
     pub scenario: String,
     #[arg(long, default_value = "Microlino")]
     pub vehicle: String,
@@ -84,8 +87,8 @@ pub struct DemoRun {
     /// The first episode's seed; each further episode takes the next.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Who drives: agent (the default with actor weights) or expert.
-    #[arg(long, value_parser = |s: &str| DriverChoice::parse(s).map_err(|e| e.to_string()))]
+    /// Who drives (default: the agent with actor weights, the expert without).
+    #[arg(long, value_parser = EnumValueParser::<Driver>::new().map(DriverChoice::from))]
     pub driver: Option<DriverChoice>,
     /// Start a new episode (next seed) after this many ticks of one, e.g. 50 to read θ̂ at
     /// 5 s over many episodes (default: each runs to its end).

@@ -79,8 +79,8 @@ use dynadreamer_core::util::TrajectoryHash;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
-/// Which driver a rollout uses.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// Which driver a rollout uses (`rollout --policy`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Policy {
     Expert,
     Random,
