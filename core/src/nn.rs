@@ -9,8 +9,8 @@ use std::rc::Rc;
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 
-use crate::kernels::conv;
 pub use crate::kernels::elementwise::{gru_cell, sigmoid, silu, tanh};
+use crate::kernels::linear;
 use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -272,7 +272,7 @@ impl Linear {
         let rows = x.elem_count() / inputs;
         let x = x.reshape((rows, inputs))?;
         let y = match self.kernels {
-            Kernels::Fast => conv::linear(&x, &self.weight, &self.bias)?,
+            Kernels::Fast => linear::linear(&x, &self.weight, &self.bias)?,
             Kernels::Candle => x.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?,
         };
         let mut out = dims;

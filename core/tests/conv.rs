@@ -4,6 +4,7 @@
 
 use candle_core::{Device, Tensor, Var};
 use dynadreamer_core::kernels::conv;
+use dynadreamer_core::kernels::linear::linear;
 
 fn rel_diff(a: &Tensor, b: &Tensor) -> f32 {
     let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap();
@@ -323,13 +324,13 @@ fn linear_matches_candle_forward_and_backward() {
         let candle = |x: &Tensor, w: &Tensor, b: &Tensor| {
             x.matmul(&w.t().unwrap()).unwrap().broadcast_add(b).unwrap()
         };
-        let (y, g) = grads(|x, w, b| conv::linear(x, w, b).unwrap(), &x, &w, &b, 44);
+        let (y, g) = grads(|x, w, b| linear(x, w, b).unwrap(), &x, &w, &b, 44);
         let (y_ref, g_ref) = grads(candle, &x, &w, &b, 44);
         let what = format!("{rows}×{inputs}→{outputs}");
         assert_same(&what, (&y, &g), (&y_ref, &g_ref));
     }
     let x = random(&[2, 3], 1);
-    assert!(conv::linear(&x, &random(&[4, 5], 2), &random(&[4], 3)).is_err());
+    assert!(linear(&x, &random(&[4, 5], 2), &random(&[4], 3)).is_err());
 }
 
 /// The fused Adam takes the same steps as candle_nn's AdamW with weight decay off.

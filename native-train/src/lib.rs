@@ -2,6 +2,7 @@
 //! machine-readable result, so integration tests call the same code the binary runs.
 
 // Shared by the commands; none of them imports a command module.
+pub mod cli;
 pub mod cli_choices;
 pub mod config;
 pub mod demonstrations;

@@ -26,7 +26,8 @@ use std::sync::Mutex;
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::elementwise::{silu_all, silu_grad_all};
-use super::{cpu_slice, fail, for_each_chunk, threads, with_data};
+use super::gemm::{gemm_into, gemm_raw, View};
+use super::{cpu_slice, fail, for_each_chunk, needs_grad, threads, with_data};
 
 /// The large image side of a convolution: N images of C channels, H × W, read by a k × k
 /// kernel with stride s and zero padding p into Hₒ × Wₒ outputs.
@@ -446,144 +447,6 @@ fn scatter(s: usize, dst: &mut [f32], src: &[f32]) {
     }
 }
 
-/// A strided view of a matrix for gemm: element (i, j) is at data[i·rs + j·cs].
-#[derive(Clone, Copy)]
-struct View<'a> {
-    data: &'a [f32],
-    rs: usize,
-    cs: usize,
-}
-
-impl<'a> View<'a> {
-    fn rows(data: &'a [f32], cols: usize) -> Self {
-        Self {
-            data,
-            rs: cols,
-            cs: 1,
-        }
-    }
-
-    fn t(self) -> Self {
-        Self {
-            data: self.data,
-            rs: self.cs,
-            cs: self.rs,
-        }
-    }
-
-    fn covers(&self, rows: usize, cols: usize) -> bool {
-        rows == 0 || cols == 0 || (rows - 1) * self.rs + (cols - 1) * self.cs < self.data.len()
-    }
-}
-
-/// dst (m × n, row stride `dst_rs`) = lhs (m × k) · rhs (k × n), or += when `accumulate`, on
-/// `threads` threads.
-#[allow(clippy::too_many_arguments)]
-fn gemm_into(
-    dst: &mut [f32],
-    dst_rs: usize,
-    accumulate: bool,
-    m: usize,
-    n: usize,
-    k: usize,
-    lhs: View,
-    rhs: View,
-    threads: usize,
-) -> Result<()> {
-    // SAFETY: dst is an exclusive slice of dst.len() elements.
-    unsafe {
-        gemm_threads(
-            dst.as_mut_ptr(),
-            dst_rs,
-            dst.len(),
-            accumulate,
-            m,
-            n,
-            k,
-            lhs,
-            rhs,
-            threads,
-        )
-    }
-}
-
-/// `gemm_into` on one thread through a raw destination of `dst_len` elements.
-///
-/// # Safety
-/// `dst` must be valid for writes of `dst_len` elements that nothing else reads or writes
-/// during the call.
-#[allow(clippy::too_many_arguments)]
-unsafe fn gemm_raw(
-    dst: *mut f32,
-    dst_rs: usize,
-    dst_len: usize,
-    accumulate: bool,
-    m: usize,
-    n: usize,
-    k: usize,
-    lhs: View,
-    rhs: View,
-) -> Result<()> {
-    gemm_threads(dst, dst_rs, dst_len, accumulate, m, n, k, lhs, rhs, 1)
-}
-
-/// # Safety
-/// As `gemm_raw`.
-#[allow(clippy::too_many_arguments)]
-unsafe fn gemm_threads(
-    dst: *mut f32,
-    dst_rs: usize,
-    dst_len: usize,
-    accumulate: bool,
-    m: usize,
-    n: usize,
-    k: usize,
-    lhs: View,
-    rhs: View,
-    threads: usize,
-) -> Result<()> {
-    let dst_covers = m == 0 || n == 0 || (m - 1) * dst_rs + n <= dst_len;
-    if !lhs.covers(m, k) || !rhs.covers(k, n) || !dst_covers || n > dst_rs {
-        return fail(format!(
-            "conv: gemm operands do not cover {m}×{k} · {k}×{n}"
-        ));
-    }
-    if m == 0 || n == 0 || k == 0 {
-        return Ok(());
-    }
-    let parallelism = if threads > 1 {
-        gemm::Parallelism::Rayon(threads)
-    } else {
-        gemm::Parallelism::None
-    };
-    // SAFETY: the checks above keep every index gemm reads inside lhs and rhs and every index
-    // it writes, (m − 1)·dst_rs + n − 1 at most, inside the caller's dst_len elements.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst,
-            1,
-            dst_rs as isize,
-            accumulate,
-            lhs.data.as_ptr(),
-            lhs.cs as isize,
-            lhs.rs as isize,
-            rhs.data.as_ptr(),
-            rhs.cs as isize,
-            rhs.rs as isize,
-            if accumulate { 1.0 } else { 0.0 },
-            1.0,
-            false,
-            false,
-            false,
-            parallelism,
-        );
-    }
-    Ok(())
-}
-
 fn dims4(layout: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
     match layout.dims() {
         &[a, b, c, d] => Ok((a, b, c, d)),
@@ -611,11 +474,6 @@ fn check_weight(
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
-}
-
-/// Whether backprop needs the gradient of this tensor.
-fn needs_grad(t: &Tensor) -> bool {
-    t.track_op()
 }
 
 /// Per-channel sums of an (N, C, L) tensor.
@@ -817,129 +675,6 @@ impl CustomOp3 for GemmConv {
             Some(Tensor::from_vec(db, outputs, device)?),
         ))
     }
-}
-
-/// y = x·Wᵀ + b for x (rows, in), W (out, in), b (out) as one op: one gemm forward, two
-/// backward, and no transposed-weight node whose gradient candle would accumulate separately.
-struct LinearOp;
-
-impl CustomOp3 for LinearOp {
-    fn name(&self) -> &'static str {
-        "gemm-linear"
-    }
-
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        ws: &CpuStorage,
-        wl: &Layout,
-        bs: &CpuStorage,
-        bl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (&[rows, inputs], &[outputs, w_in], &[b_len]) = (xl.dims(), wl.dims(), bl.dims())
-        else {
-            return fail(format!(
-                "linear: input {:?}, weight {:?}, bias {:?} (expected 2, 2 and 1 dimensions)",
-                xl.dims(),
-                wl.dims(),
-                bl.dims()
-            ));
-        };
-        if w_in != inputs || b_len != outputs {
-            return fail(format!(
-                "linear: input {:?}, weight {:?}, bias {:?} do not match",
-                xl.dims(),
-                wl.dims(),
-                bl.dims()
-            ));
-        }
-        let (x, w, b) = (
-            cpu_slice(xs, xl, "input")?,
-            cpu_slice(ws, wl, "weight")?,
-            cpu_slice(bs, bl, "bias")?,
-        );
-        let mut y: Vec<f32> = (0..rows).flat_map(|_| b.iter().copied()).collect();
-        let wt = View::rows(w, inputs).t();
-        gemm_into(
-            &mut y,
-            outputs,
-            true,
-            rows,
-            outputs,
-            inputs,
-            View::rows(x, inputs),
-            wt,
-            threads(),
-        )?;
-        Ok((CpuStorage::F32(y), Shape::from((rows, outputs))))
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _b: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (rows, inputs) = x.dims2()?;
-        let outputs = w.dim(0)?;
-        let device = x.device();
-        with_data(grad, "gradient", |g| {
-            let gv = View::rows(g, outputs);
-            let mut db = vec![0f32; outputs];
-            for row in g.chunks(outputs) {
-                db.iter_mut().zip(row).for_each(|(d, v)| *d += v);
-            }
-            let mut dw = vec![0f32; outputs * inputs];
-            with_data(x, "input", |x| {
-                let xv = View::rows(x, inputs);
-                gemm_into(
-                    &mut dw,
-                    inputs,
-                    false,
-                    outputs,
-                    inputs,
-                    rows,
-                    gv.t(),
-                    xv,
-                    threads(),
-                )
-            })?;
-            let dx = if needs_grad(x) {
-                let mut dx = vec![0f32; rows * inputs];
-                with_data(w, "weight", |w| {
-                    let wv = View::rows(w, inputs);
-                    gemm_into(
-                        &mut dx,
-                        inputs,
-                        false,
-                        rows,
-                        inputs,
-                        outputs,
-                        gv,
-                        wv,
-                        threads(),
-                    )
-                })?;
-                Some(Tensor::from_vec(dx, (rows, inputs), device)?)
-            } else {
-                None
-            };
-            Ok((
-                dx,
-                Some(Tensor::from_vec(dw, (outputs, inputs), device)?),
-                Some(Tensor::from_vec(db, outputs, device)?),
-            ))
-        })
-    }
-}
-
-/// x·Wᵀ + b for x (rows, in) through gemm (candle's `x.matmul(&w.t())` plus a broadcast bias).
-pub fn linear(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    x.contiguous()?
-        .apply_op3(&weight.contiguous()?, &bias.contiguous()?, LinearOp)
 }
 
 /// What follows the bias inside a fused conv op.

@@ -1,11 +1,13 @@
-//! The CPU kernels under the layers of [`crate::nn`] and the tokenizer: gemm convolutions and
-//! the linear layer ([`conv`]), and fused element-wise activations and the GRU cell
-//! ([`elementwise`]), each a candle custom op with its own backward. Here are the helpers
-//! they share: parallel chunks on rayon's pool natively (one thread in wasm), and raw f32
-//! slices of CPU tensors.
+//! The CPU kernels under the layers of [`crate::nn`] and the tokenizer: gemm convolutions
+//! ([`conv`]), the linear layer ([`linear`]), both over the gemm helpers of `gemm`, and fused
+//! element-wise activations and the GRU cell ([`elementwise`]), each a candle custom op with
+//! its own backward. Here are the helpers they share: parallel chunks on rayon's pool natively
+//! (one thread in wasm), raw f32 slices of CPU tensors, and whether a tensor needs a gradient.
 
 pub mod conv;
 pub mod elementwise;
+mod gemm;
+pub mod linear;
 
 use candle_core::{CpuStorage, Layout, Result, Storage, Tensor};
 
@@ -72,4 +74,9 @@ pub(crate) fn with_data<T>(
         Storage::Cpu(cpu) => f(cpu_slice(cpu, layout, what)?),
         _ => fail(format!("conv: {what} must be on the CPU")),
     }
+}
+
+/// Whether backprop needs the gradient of this tensor.
+pub(crate) fn needs_grad(t: &Tensor) -> bool {
+    t.track_op()
 }
