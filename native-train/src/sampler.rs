@@ -3,6 +3,7 @@
 
 use anyhow::Result;
 use candle_core::{Device, Tensor};
+use dynadreamer_core::egodyn::data::EpisodeInfo;
 use dynadreamer_core::sim::privileged::FEATURES;
 use dynadreamer_core::wm::model::{WmBatch, WmConfig};
 use rand_chacha::ChaCha8Rng;
@@ -200,7 +201,7 @@ impl<'a> SequenceSampler<'a> {
             .map(|_| {
                 let e = &self.data.episodes
                     [self.terminated[rng.random_range(0..self.terminated.len())]];
-                e.start + e.len.saturating_sub(self.seq_len)
+                self.window_start(e, e.len)
             })
             .collect()
     }
@@ -219,8 +220,14 @@ impl<'a> SequenceSampler<'a> {
             self.training_weights[k - 1].0
         };
         let e = &self.data.episodes[self.training_weights[k].1];
+        self.window_start(e, r - before)
+    }
+
+    /// The window of episode `e` that starts `offset` steps in, moved back to L − T where it
+    /// would outrun the episode; an episode shorter than T is its one padded window.
+    fn window_start(&self, e: &EpisodeInfo, offset: usize) -> usize {
         if e.len >= self.seq_len {
-            e.start + (r - before).min(e.len - self.seq_len)
+            e.start + offset.min(e.len - self.seq_len)
         } else {
             e.start
         }
