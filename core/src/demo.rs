@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::agent::actor::Actor;
-use crate::agent::pilot::{uses_psi, Driver, Pilot};
+use crate::agent::pilot::{Driver, Pilot};
 use crate::agent::AgentConfig;
 use crate::egodyn::{EgoDynConfig, EgoDynamics};
 use crate::nn::Params;
@@ -140,7 +140,7 @@ impl Models {
             )?),
             None => None,
         };
-        let needs_psi = uses_psi(card.wm.variant);
+        let needs_psi = card.wm.variant.uses_psi();
         let ego = match (ego, &card.egodyn, needs_psi) {
             (Some(bytes), Some(config), _) => Some(EgoDynamics::from_safetensors(
                 config.clone(),

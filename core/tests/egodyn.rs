@@ -4,12 +4,13 @@
 #![allow(clippy::needless_range_loop)] // parallel arrays indexed together read clearer by index
 
 use candle_core::{Device, Tensor, Var};
-use dynadreamer_core::egodyn::data::{collect, Dataset, Exploration};
+use dynadreamer_core::egodyn::data::{collect, Exploration};
 use dynadreamer_core::egodyn::online::OnlineIdentifier;
 use dynadreamer_core::egodyn::train::Trainer;
 use dynadreamer_core::egodyn::{
     theta_f32, EgoDynConfig, EgoDynamics, Normaliser, RolloutContext, Variant, STATE_DIM, THETA_DIM,
 };
+use dynadreamer_core::replay::Dataset;
 use dynadreamer_core::sim::chassis::{Action, Chassis};
 use dynadreamer_core::sim::env::VehicleChoice;
 use dynadreamer_core::sim::fleet::{self, Theta, VehicleInstance};
@@ -487,14 +488,7 @@ fn losses_fall_on_a_small_fixed_dataset() {
 }
 
 #[test]
-fn dataset_and_weights_round_trip_and_truncation_is_an_error() {
-    let data = small_data();
-    let bytes = data.to_safetensors().unwrap();
-    let back = Dataset::from_safetensors(&bytes).unwrap();
-    assert_eq!(back, data);
-    let err = Dataset::from_safetensors(&bytes[..bytes.len() / 2]).unwrap_err();
-    assert!(err.to_string().contains("data"), "{err}");
-
+fn weights_round_trip_and_truncation_is_an_error() {
     let m = model(Variant::Full);
     let w = m.to_safetensors().unwrap();
     let loaded = EgoDynamics::from_safetensors(m.config.clone(), &w, &Device::Cpu).unwrap();
@@ -527,38 +521,6 @@ fn dataset_and_weights_round_trip_and_truncation_is_an_error() {
         .err()
         .unwrap();
     assert!(err.to_string().contains("encoder.gru"), "{err}");
-}
-
-#[test]
-fn replay_trim_drops_the_oldest_episodes_and_keeps_the_index() {
-    use dynadreamer_core::egodyn::data::{collect, Exploration};
-    use dynadreamer_core::sim::env::VehicleChoice;
-    let mut data = collect(
-        &VehicleChoice::TrainPool,
-        3,
-        21,
-        Exploration::default(),
-        Some(64),
-        2,
-        |_| {},
-    )
-    .unwrap();
-    let lens: Vec<usize> = data.episodes.iter().map(|e| e.len).collect();
-    let third = data.episodes[2].clone();
-    let frame = 64 * 64 * 3;
-    let last_frame = data.frames[(third.start) * frame..(third.start + 1) * frame].to_vec();
-    data.trim(lens[2] + lens[1] - 1);
-    // Two episodes no longer fit: only the last one remains, moved to the front.
-    assert_eq!(data.episodes.len(), 1);
-    assert_eq!(data.len(), lens[2]);
-    assert_eq!(data.episodes[0].start, 0);
-    assert_eq!(data.episodes[0].theta, third.theta);
-    assert_eq!(data.frames.len(), lens[2] * frame);
-    assert_eq!(&data.frames[..frame], &last_frame[..]);
-    assert_eq!(data.episode(lens[2] - 1).len, lens[2]);
-    // A capacity above the size drops nothing.
-    data.trim(1_000_000);
-    assert_eq!(data.episodes.len(), 1);
 }
 
 /// A smoke model whose residual's zero-initialised output layer is set to random weights, so
@@ -1190,77 +1152,4 @@ fn collection_noise_scaled_to_zero_is_the_expert_alone() {
         .zip(&noisy.actions)
         .any(|(a, b)| a != b);
     assert!(differs, "the default noise moves the actions");
-}
-
-#[test]
-fn privileged_rows_stay_aligned_with_the_steps_through_trim_append_and_files() {
-    use dynadreamer_core::egodyn::data::Dataset;
-    use dynadreamer_core::sim::task::EndEvent;
-    let theta = VehicleInstance::nominal(&fleet::vehicle("Model3").unwrap()).theta();
-    // Episodes of 3, 4 and 5 states; row k of the privileged state is [k, k + 0.5, 0, …].
-    let record = |data: &mut Dataset, labelled: bool, offset: usize| {
-        let mut k = offset;
-        for len in [3usize, 4, 5] {
-            for _ in 0..len - 1 {
-                data.record_step([k as f32; 6], [0.1, 0.2], 1.0, &[]);
-                if labelled {
-                    data.record_privileged(std::array::from_fn(|j| k as f32 + 0.5 * j as f32));
-                }
-                k += 1;
-            }
-            data.end_episode(
-                [k as f32; 6],
-                &[],
-                EndEvent::OutOfLane,
-                &theta,
-                "Model3",
-                "urban",
-            );
-            if labelled {
-                data.record_privileged(std::array::from_fn(|j| k as f32 + 0.5 * j as f32));
-            }
-            k += 1;
-        }
-    };
-    let mut data = Dataset::with_frames(0);
-    record(&mut data, true, 0);
-    assert!(data.has_privileged());
-    assert_eq!(data.privileged.len(), 12);
-    // Dropping the first episode drops its rows: step 0 is now state 3, row 3.
-    data.trim(10);
-    assert_eq!(data.len(), 9);
-    assert_eq!(data.states[0][0], 3.0);
-    assert_eq!(data.privileged[0][0], 3.0);
-    assert_eq!(data.privileged[8][1], 11.5);
-    let mut more = Dataset::with_frames(0);
-    record(&mut more, true, 100);
-    data.append(more);
-    assert!(data.has_privileged());
-    assert_eq!(data.privileged[9][0], 100.0);
-    let back = Dataset::from_safetensors(&data.to_safetensors().unwrap()).unwrap();
-    assert_eq!(back.privileged, data.privileged);
-    assert!(back.has_privileged());
-    // A replay begun without the rows (an older checkpoint) stays without, never misaligned.
-    let mut old = Dataset::with_frames(0);
-    record(&mut old, false, 0);
-    record(&mut old, true, 50);
-    assert!(old.privileged.is_empty() && !old.has_privileged());
-    let old_back = Dataset::from_safetensors(&old.to_safetensors().unwrap()).unwrap();
-    assert!(old_back.privileged.is_empty());
-    let mut labelled = Dataset::with_frames(0);
-    record(&mut labelled, true, 200);
-    old.append(labelled);
-    assert!(old.privileged.is_empty() && !old.has_privileged());
-    // A file whose rows do not match its steps is refused, naming the tensor.
-    let bytes = data.to_safetensors().unwrap();
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-    let mut tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
-    let short = tensors["privileged"].narrow(0, 0, 5).unwrap();
-    tensors.insert("privileged".into(), short);
-    let broken = safetensors::serialize(tensors.iter(), meta.metadata().clone()).unwrap();
-    let err = Dataset::from_safetensors(&broken)
-        .err()
-        .unwrap()
-        .to_string();
-    assert!(err.contains("`privileged`"), "{err}");
 }

@@ -7,10 +7,11 @@ use std::time::Instant;
 
 use anyhow::{bail, Result};
 use candle_core::Device;
-use dynadreamer_core::egodyn::data::{collect, Dataset, Exploration};
+use dynadreamer_core::egodyn::data::{collect, Exploration};
 use dynadreamer_core::egodyn::online::OnlineIdentifier;
 use dynadreamer_core::egodyn::train::Trainer;
 use dynadreamer_core::egodyn::{EgoDynConfig, EgoDynamics, Normaliser, RolloutContext, Variant};
+use dynadreamer_core::replay::Dataset;
 use dynadreamer_core::sim::env::VehicleChoice;
 use dynadreamer_core::sim::fleet::Theta;
 use serde::Serialize;

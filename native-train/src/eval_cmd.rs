@@ -10,8 +10,8 @@ use std::path::Path;
 
 use anyhow::{bail, Result};
 use candle_core::Device;
-use dynadreamer_core::egodyn::data::Dataset;
 use dynadreamer_core::metrics;
+use dynadreamer_core::replay::Dataset;
 use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario, VehicleChoice};
 use dynadreamer_core::sim::task::EndEvent;
 use rand::SeedableRng;

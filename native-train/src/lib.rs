@@ -10,7 +10,6 @@ pub mod eval_report;
 pub mod metrics;
 pub mod progress;
 pub mod run_dir;
-pub mod sampler;
 pub mod tables;
 pub mod timing;
 

@@ -5,15 +5,15 @@
 
 use anyhow::Result;
 use candle_core::{Device, Tensor};
-use dynadreamer_core::egodyn::data::Dataset;
 use dynadreamer_core::egodyn::{EgoDynamics, RolloutContext, STATE_DIM, THETA_DIM};
 use dynadreamer_core::metrics;
+use dynadreamer_core::replay::Dataset;
 use dynadreamer_core::sim::fleet::Theta;
 use dynadreamer_core::wm::model::{ContextInput, WarmUp, WmBatch, WmConfig, WorldModel};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::sampler::SequenceSampler;
+use dynadreamer_core::replay::sampler::SequenceSampler;
 
 /// Identification metrics of one evaluation set.
 #[derive(Clone, Debug, Default, Serialize)]
@@ -102,7 +102,7 @@ pub(crate) fn by_vehicle(
 pub(crate) fn summarise(
     data: &Dataset,
     thetas: &[Vec<[f32; THETA_DIM]>],
-    keep: impl Fn(&dynadreamer_core::egodyn::data::EpisodeInfo) -> bool,
+    keep: impl Fn(&dynadreamer_core::replay::EpisodeInfo) -> bool,
 ) -> IdMetrics {
     let mut per_episode = Vec::new();
     let mut per_param = [0.0f64; THETA_DIM];
@@ -270,7 +270,7 @@ pub fn evaluable(config: &WmConfig) -> bool {
 
 pub fn split_metrics(
     wm: &WorldModel,
-    data: &dynadreamer_core::egodyn::data::Dataset,
+    data: &dynadreamer_core::replay::Dataset,
     egodyn: Option<&dynadreamer_core::egodyn::EgoDynamics>,
     sequences: usize,
     rng: &mut ChaCha8Rng,
@@ -359,7 +359,7 @@ pub fn split_metrics(
 /// module rolls the imagined ego state forward under the same actions).
 pub(crate) fn open_loop(
     wm: &WorldModel,
-    data: &dynadreamer_core::egodyn::data::Dataset,
+    data: &dynadreamer_core::replay::Dataset,
     egodyn: Option<&dynadreamer_core::egodyn::EgoDynamics>,
     batch: &WmBatch,
     start: usize,

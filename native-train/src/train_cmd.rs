@@ -13,13 +13,13 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
-use dynadreamer_core::agent::pilot::{uses_psi, Driver, Pilot};
+use dynadreamer_core::agent::pilot::{Driver, Pilot};
 use dynadreamer_core::agent::{Agent, Demonstrations};
-use dynadreamer_core::egodyn::data::Dataset;
 use dynadreamer_core::egodyn::train::{Trainer, UpdateLosses};
 use dynadreamer_core::egodyn::{EgoDynConfig, EgoDynamics, Normaliser};
 use dynadreamer_core::nn::Params;
 use dynadreamer_core::optim::{clip_scale, grad_norm, Adam};
+use dynadreamer_core::replay::Dataset;
 use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario, VehicleChoice};
 use dynadreamer_core::sim::expert::Expert;
 use dynadreamer_core::sim::privileged::privileged_features;
@@ -33,7 +33,7 @@ use serde::Serialize;
 
 use crate::config::TrainConfig;
 use crate::run_dir::{load_into, read_safetensors, read_state, write_safetensors, LoopState};
-use crate::sampler::SequenceSampler;
+use dynadreamer_core::replay::sampler::SequenceSampler;
 
 /// The checkpoint file of the expert's actions at the demonstration steps.
 const DEMONSTRATIONS_FILE: &str = "demonstrations.safetensors";
@@ -669,7 +669,7 @@ pub fn train(
                     Some(_) => Some(windows(CacheField::Psi)?),
                     None => None,
                 };
-                Some(match (&ego, uses_psi(config.wm.variant)) {
+                Some(match (&ego, config.wm.variant.uses_psi()) {
                     (Some(trainer), true) => {
                         let e = &trainer.model;
                         let k = e.config.window;
@@ -801,7 +801,7 @@ fn world_model_step(
     (rng, wm_rng): (&mut ChaCha8Rng, &mut ChaCha8Rng),
     device: &Device,
 ) -> Result<WmStep> {
-    if ego.is_none() && uses_psi(config.wm.variant) {
+    if ego.is_none() && config.wm.variant.uses_psi() {
         let model = match pretrained.take() {
             Some(model) => model,
             None => {
@@ -834,7 +834,7 @@ fn world_model_step(
     let sampler = SequenceSampler::new(
         replay,
         &config.wm,
-        model.filter(|_| uses_psi(config.wm.variant)),
+        model.filter(|_| config.wm.variant.uses_psi()),
     )?;
     let terminal = sampler.terminal_starts(config.run.terminal_windows, rng);
     let mut starts = sampler.training_starts(config.wm.batch - terminal.len(), rng);
@@ -843,7 +843,10 @@ fn world_model_step(
     let losses = wm.losses(&batch, wm_rng)?;
     let grads = losses.total.backward()?;
     let norm = grad_norm(wm_vars, &grads)?;
-    wm_opt.step_scaled(&grads, clip_scale(norm, crate::sampler::WM_GRAD_CLIP))?;
+    wm_opt.step_scaled(
+        &grads,
+        clip_scale(norm, dynadreamer_core::wm::model::GRAD_CLIP),
+    )?;
     Ok(WmStep {
         starts,
         batch,

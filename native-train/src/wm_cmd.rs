@@ -15,7 +15,8 @@ use serde::Serialize;
 
 use crate::config::preset;
 use crate::metrics::{open_loop, split_metrics, WmSplitMetrics, HORIZONS, K_CTX};
-use crate::sampler::{SequenceSampler, WM_GRAD_CLIP};
+use dynadreamer_core::replay::sampler::SequenceSampler;
+use dynadreamer_core::wm::model::GRAD_CLIP as WM_GRAD_CLIP;
 
 /// Milliseconds and achieved GFLOP/s of one phase of an update.
 #[derive(Clone, Debug, Serialize)]
@@ -487,8 +488,8 @@ pub fn imagination_strip(weights: &std::path::Path, seed: u64) -> Result<(usize,
 type OfflineModels = (
     WorldModel,
     Option<dynadreamer_core::egodyn::EgoDynamics>,
-    dynadreamer_core::egodyn::data::Dataset,
-    dynadreamer_core::egodyn::data::Dataset,
+    dynadreamer_core::replay::Dataset,
+    dynadreamer_core::replay::Dataset,
 );
 
 /// An offline run's world model, its ego-dynamics module and its two held-out files.

@@ -156,7 +156,7 @@ fn bad_inputs_are_clear_errors() {
     let broken = dir.join("broken.safetensors");
     std::fs::write(&broken, b"not a safetensors file").unwrap();
     let err = run_dir::load_data(&broken).unwrap_err();
-    assert!(format!("{err:#}").contains("ego-dynamics data"), "{err:#}");
+    assert!(format!("{err:#}").contains("driving data"), "{err:#}");
     let err = egodyn_cmd::train_cmd(
         std::slice::from_ref(&broken),
         Variant::Full,

@@ -261,7 +261,7 @@ fn killed_run_resumes_from_its_last_checkpoint() {
     assert!(saved_steps > 0 && saved_steps <= 150, "{saved_steps}");
     assert!(state["wm_adam_step"].as_u64().unwrap() > 0);
     let replay = std::fs::read(dir.join("checkpoint/replay.safetensors")).unwrap();
-    let replay = dynadreamer_core::egodyn::data::Dataset::from_safetensors(&replay).unwrap();
+    let replay = dynadreamer_core::replay::Dataset::from_safetensors(&replay).unwrap();
     let closed = replay.episodes.iter().map(|e| e.len).sum::<usize>();
     // Each closed episode holds its steps and its final state.
     let closed_steps = closed - replay.episodes.len();
@@ -623,7 +623,7 @@ fn demonstrations_seed_the_replay_pretrain_and_clone() {
         .unwrap();
     train(&stopped, &resumed, false, |_, _| {}).unwrap();
     let checkpoint = resumed.join("checkpoint");
-    let replay = dynadreamer_core::egodyn::data::Dataset::from_safetensors(
+    let replay = dynadreamer_core::replay::Dataset::from_safetensors(
         &std::fs::read(checkpoint.join("replay.safetensors")).unwrap(),
     )
     .unwrap();
@@ -725,7 +725,7 @@ fn relabelling_labels_every_step_the_agent_drives() {
     let smoke = TrainConfig::preset("smoke").unwrap();
     let labelled = |dir: &std::path::Path| {
         let checkpoint = dir.join("checkpoint");
-        let replay = dynadreamer_core::egodyn::data::Dataset::from_safetensors(
+        let replay = dynadreamer_core::replay::Dataset::from_safetensors(
             &std::fs::read(checkpoint.join("replay.safetensors")).unwrap(),
         )
         .unwrap();

@@ -10,13 +10,8 @@ use rand_chacha::ChaCha8Rng;
 use super::actor::Actor;
 use crate::egodyn::online::OnlineIdentifier;
 use crate::egodyn::EgoDynamics;
-use crate::wm::model::{Imagined, Outcomes, RolloutStart, WmVariant, WorldModel};
+use crate::wm::model::{Imagined, Outcomes, RolloutStart, WorldModel};
 use crate::wm::transformer::KvCache;
-
-/// Whether the world-model variant reads ψ (every variant but STORM).
-pub fn uses_psi(variant: WmVariant) -> bool {
-    variant != WmVariant::Storm
-}
 
 /// The networks that drive.
 pub struct Pilot<'a> {
@@ -56,7 +51,7 @@ impl Pilot<'_> {
     /// ψ_t of x_t (None for STORM); the identifier's θ̂_t is kept in the driver.
     pub fn identify(&self, driver: &mut Driver, state: [f32; 6]) -> Result<Option<Tensor>> {
         let c = &self.wm.config;
-        match self.ego.filter(|_| uses_psi(c.variant)) {
+        match self.ego.filter(|_| c.variant.uses_psi()) {
             Some(model) => {
                 let id = driver
                     .identifier

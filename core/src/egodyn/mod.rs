@@ -33,14 +33,10 @@ use candle_core::{DType, Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
 pub use crate::nn::Params;
-use crate::sim::fleet::{self, Theta};
+use crate::sim::fleet;
 
-/// Number of chassis parameters θ = [m, Iz, lf, lr, Cf, Cr, δmax].
-pub const THETA_DIM: usize = 7;
-/// Ego state x = [vx, vy, ax, ay, ω, ω̇] (m/s, m/s, m/s², m/s², rad/s, rad/s²).
-pub const STATE_DIM: usize = 6;
-/// Action a = [a_acc, a_steer] in [−1, 1].
-pub const ACTION_DIM: usize = 2;
+pub use crate::sim::chassis::{ACTION_DIM, STATE_DIM};
+pub use crate::sim::fleet::{theta_f32, THETA_DIM};
 
 /// Which model the same code builds (DESIGN.md §4 ablations).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -349,11 +345,6 @@ impl Normaliser {
             theta_bound: std::array::from_fn(|i| b[i]),
         })
     }
-}
-
-/// θ as f32, in the order of [`Theta::NAMES`].
-pub fn theta_f32(theta: &Theta) -> [f32; THETA_DIM] {
-    theta.to_array().map(|x| x as f32)
 }
 
 /// The whole ego-dynamics module.

@@ -7,8 +7,8 @@ use candle_core::{Result, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::data::Dataset;
 use super::{EgoDynamics, RolloutContext};
+use crate::replay::Dataset;
 
 /// Losses of one update.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]

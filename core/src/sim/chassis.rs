@@ -57,6 +57,11 @@ const STATIC_FRICTION_SPEED: f64 = 0.3;
 /// Floor of the speed used in slip-angle and relaxation formulas (m/s).
 const SLIP_SPEED_FLOOR: f64 = 1.0;
 
+/// Width of the ego state x = [vx, vy, ax, ay, ω, ω̇] ([`EgoState::to_array`]).
+pub const STATE_DIM: usize = 6;
+/// Width of the action a = [a_acc, a_steer] in [−1, 1].
+pub const ACTION_DIM: usize = 2;
+
 /// A validated action a = [a_acc, a_steer] ∈ [-1, 1]². a_acc > 0 is throttle as a share of the
 /// drive limit, a_acc < 0 braking as a share of the brake limit; a_steer scales the
 /// speed-dependent steering curve times δmax (positive steers left).
@@ -141,7 +146,7 @@ pub struct EgoState {
 }
 
 impl EgoState {
-    pub fn to_array(&self) -> [f64; 6] {
+    pub fn to_array(&self) -> [f64; STATE_DIM] {
         [
             self.vx,
             self.vy,

@@ -124,6 +124,9 @@ pub struct VehicleSpec {
     pub rolling_resistance: f64,
 }
 
+/// Number of chassis parameters θ = [m, Iz, lf, lr, Cf, Cr, δmax].
+pub const THETA_DIM: usize = 7;
+
 /// Ground-truth chassis parameter vector θ* = [m, Iz, lf, lr, Cf, Cr, δmax] (SI units, rad).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Theta {
@@ -137,9 +140,9 @@ pub struct Theta {
 }
 
 impl Theta {
-    pub const NAMES: [&'static str; 7] = ["m", "iz", "lf", "lr", "cf", "cr", "delta_max"];
+    pub const NAMES: [&'static str; THETA_DIM] = ["m", "iz", "lf", "lr", "cf", "cr", "delta_max"];
 
-    pub fn to_array(&self) -> [f64; 7] {
+    pub fn to_array(&self) -> [f64; THETA_DIM] {
         [
             self.m,
             self.iz,
@@ -163,7 +166,7 @@ impl Theta {
         [cf / m, cr / m, lf * cf / iz, lr * cr / iz]
     }
 
-    pub fn from_array(a: [f64; 7]) -> Self {
+    pub fn from_array(a: [f64; THETA_DIM]) -> Self {
         Self {
             m: a[0],
             iz: a[1],
@@ -174,6 +177,11 @@ impl Theta {
             delta_max: a[6],
         }
     }
+}
+
+/// θ as f32, in the order of [`Theta::NAMES`] (how the replay and the identifier keep it).
+pub fn theta_f32(theta: &Theta) -> [f32; THETA_DIM] {
+    theta.to_array().map(|x| x as f32)
 }
 
 /// The nine per-instance randomisation factors of the paper (Section VI-A).

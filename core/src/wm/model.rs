@@ -22,6 +22,9 @@ use super::transformer::{BlockKind, KvCache, Transformer, TransformerConfig};
 use crate::nn::{layer_norm, silu_with, Activation, Kernels, Linear, Mlp, Params};
 use crate::sim::privileged::{FEATURES, PRECISION};
 
+/// Global-norm clip of world-model gradients (STORM and DreamerV3 use 1000 on their losses).
+pub const GRAD_CLIP: f64 = 1000.0;
+
 /// Which world model the same code builds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -37,6 +40,11 @@ pub enum WmVariant {
 }
 
 impl WmVariant {
+    /// Whether the variant computes ψ (every variant but STORM).
+    pub fn uses_psi(self) -> bool {
+        self != Self::Storm
+    }
+
     pub fn parse(name: &str) -> std::result::Result<Self, String> {
         match name {
             "dynadreamer" => Ok(Self::Dynadreamer),

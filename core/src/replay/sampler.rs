@@ -1,15 +1,17 @@
-//! Logged episodes as world-model training and evaluation sequences ([`SequenceSampler`]), and
-//! the gradient clip of every world-model update ([`WM_GRAD_CLIP`]).
+//! The replay's episodes as world-model training and evaluation sequences of T steps (the
+//! batches of Eq. `eq:dd-loss`), with ψ_t from a frozen ego-dynamics module.
 
-use anyhow::Result;
-use candle_core::{Device, Tensor};
-use dynadreamer_core::egodyn::data::EpisodeInfo;
-use dynadreamer_core::sim::privileged::FEATURES;
-use dynadreamer_core::wm::model::{WmBatch, WmConfig};
+use candle_core::{Device, Result, Tensor};
 use rand_chacha::ChaCha8Rng;
 
-/// Global-norm clip of world-model gradients (STORM / DreamerV3 use 1000 on their losses).
-pub const WM_GRAD_CLIP: f64 = 1000.0;
+use super::{Dataset, EpisodeInfo};
+use crate::egodyn::EgoDynamics;
+use crate::sim::privileged::FEATURES;
+use crate::wm::model::{WmBatch, WmConfig};
+
+fn sampler_error(message: String) -> candle_core::Error {
+    candle_core::Error::Msg(message)
+}
 
 /// Logged episodes as world-model training sequences, with ψ from a frozen ego-dynamics module.
 ///
@@ -21,28 +23,28 @@ pub const WM_GRAD_CLIP: f64 = 1000.0;
 /// episodes shorter than T never at all (in the agent's early runs most episodes are 15-40
 /// steps and end out of lane, and the continuation head learnt almost nothing).
 pub struct SequenceSampler<'a> {
-    data: &'a dynadreamer_core::egodyn::data::Dataset,
+    data: &'a Dataset,
     starts: Vec<usize>,
     /// Training windows: (cumulative weight, episode index) per episode with a transition.
     training_weights: Vec<(usize, usize)>,
     /// Episodes that end in a terminal state and have a transition.
     terminated: Vec<usize>,
     seq_len: usize,
-    egodyn: Option<&'a dynadreamer_core::egodyn::EgoDynamics>,
+    egodyn: Option<&'a EgoDynamics>,
 }
 
 impl<'a> SequenceSampler<'a> {
     pub fn new(
-        data: &'a dynadreamer_core::egodyn::data::Dataset,
+        data: &'a Dataset,
         config: &WmConfig,
-        egodyn: Option<&'a dynadreamer_core::egodyn::EgoDynamics>,
+        egodyn: Option<&'a EgoDynamics>,
     ) -> Result<Self> {
         let size = config.tokenizer.image;
         if data.frame_size != size {
-            anyhow::bail!(
+            return Err(sampler_error(format!(
                 "the data holds BEV frames of {} px, the preset needs {size}: collect with `egodyn collect --bev {size}`",
                 data.frame_size
-            );
+            )));
         }
         let t = config.seq_len;
         let starts: Vec<usize> = data
@@ -58,7 +60,9 @@ impl<'a> SequenceSampler<'a> {
             training_weights.push((total, index));
         }
         if training_weights.is_empty() {
-            anyhow::bail!("no episode has a transition to learn from");
+            return Err(sampler_error(
+                "no episode has a transition to learn from".into(),
+            ));
         }
         let terminated = (data.episodes.iter().enumerate())
             .filter(|(_, e)| e.terminated && e.len >= 2)
@@ -66,11 +70,10 @@ impl<'a> SequenceSampler<'a> {
             .collect();
         if let Some(e) = egodyn {
             if e.config.context != config.context {
-                anyhow::bail!(
+                return Err(sampler_error(format!(
                     "the ego-dynamics module has |ψ| = {}, the world model expects {}",
-                    e.config.context,
-                    config.context
-                );
+                    e.config.context, config.context
+                )));
             }
         }
         Ok(Self {
@@ -131,7 +134,7 @@ impl<'a> SequenceSampler<'a> {
             .permute((0, 1, 4, 2, 3))?
             .contiguous()?;
         let psi = match self.egodyn {
-            Some(e) if dynadreamer_core::agent::pilot::uses_psi(config.variant) => {
+            Some(e) if config.variant.uses_psi() => {
                 let k = e.config.window;
                 let (mut ws, mut wa) = (Vec::new(), Vec::new());
                 for &start in starts {
@@ -168,7 +171,10 @@ impl<'a> SequenceSampler<'a> {
     pub fn random_starts(&self, count: usize, rng: &mut ChaCha8Rng) -> Result<Vec<usize>> {
         use rand::Rng;
         if self.starts.is_empty() {
-            anyhow::bail!("no episode is {} steps long", self.seq_len);
+            return Err(sampler_error(format!(
+                "no episode is {} steps long",
+                self.seq_len
+            )));
         }
         Ok((0..count)
             .map(|_| self.starts[rng.random_range(0..self.starts.len())])
@@ -237,9 +243,8 @@ impl<'a> SequenceSampler<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use dynadreamer_core::egodyn::data::Dataset;
-    use dynadreamer_core::sim::fleet::Theta;
-    use dynadreamer_core::sim::task::EndEvent;
+    use crate::sim::fleet::Theta;
+    use crate::sim::task::EndEvent;
     use rand::SeedableRng;
 
     /// Episodes of `lengths` observations (the last one closing each), frames filled with the
