@@ -142,6 +142,71 @@ impl DemonstrationConfig {
 }
 
 impl TrainConfig {
+    /// The settings `train` cannot run with, each refused with the reason.
+    pub fn check_trainable(&self) -> Result<()> {
+        let config = self;
+        let rc = &config.run;
+        dynadreamer_core::sim::env::Scenario::parse(&rc.scenario).map_err(anyhow::Error::msg)?;
+        if dynadreamer_core::sim::env::VehicleChoice::pool(&rc.vehicles).is_none() {
+            bail!(
+                "run.vehicles `{}`: expected train-pool or scaled-pool",
+                rc.vehicles
+            );
+        }
+        if rc.imagination_context == 0
+            || rc.imagination_context + rc.imagination_horizon > config.wm.seq_len
+        {
+            bail!(
+            "run.imagination_context {} + run.imagination_horizon {} must be at least 1 and at \
+             most wm.seq_len {}: an imagination may not run past the sequence length the world \
+             model is trained on (a run saved with a shorter wm.seq_len resumes with \
+             --set wm.seq_len={})",
+            rc.imagination_context,
+            rc.imagination_horizon,
+            config.wm.seq_len,
+            rc.imagination_context + rc.imagination_horizon
+        );
+        }
+        let dc = &rc.demonstrations;
+        if dc.steps == 0
+            && (dc.pretrain_updates > 0 || dc.cloning_weight > 0.0 || dc.cloning_final_weight > 0.0)
+        {
+            bail!(
+            "run.demonstrations: pretrain_updates {} and cloning_weight {} need demonstrations              (run.demonstrations.steps is 0)",
+            dc.pretrain_updates,
+            dc.cloning_weight
+        );
+        }
+        if dc.relabel && dc.cloning_weight <= 0.0 {
+            bail!("run.demonstrations.relabel needs a cloning_weight above 0 to use its labels");
+        }
+        let finite = |x: f64| x >= 0.0 && x.is_finite();
+        if !(finite(dc.noise) && finite(dc.cloning_weight) && finite(dc.cloning_final_weight)) {
+            bail!(
+            "run.demonstrations: noise {}, cloning_weight {} and cloning_final_weight {} must be \
+             finite and ≥ 0",
+            dc.noise,
+            dc.cloning_weight,
+            dc.cloning_final_weight
+        );
+        }
+        let pw = config.wm.privileged_weight;
+        if !(pw >= 0.0 && pw.is_finite()) {
+            bail!("wm.privileged_weight {pw} must be finite and ≥ 0");
+        }
+        if rc.imagination_repeats == 0 {
+            bail!("run.imagination_repeats must be at least 1");
+        }
+        if rc.terminal_windows > config.wm.batch {
+            bail!(
+                "run.terminal_windows {} exceeds the world model's batch of {} windows (wm.batch)",
+                rc.terminal_windows,
+                config.wm.batch
+            );
+        }
+        Ok(())
+    }
+
     pub fn preset(name: &str) -> Result<Self> {
         let (wm, egodyn, agent) = match name {
             "paper" => (

@@ -2,16 +2,19 @@
 //! machine-readable result, so integration tests call the same code the binary runs.
 
 // Shared by the commands; none of them imports a command module.
+pub mod checkpoint;
 pub mod cli;
 pub mod cli_choices;
 pub mod config;
 pub mod demonstrations;
 pub mod eval_report;
+pub mod latent_cache;
 pub mod metrics;
 pub mod progress;
 pub mod run_dir;
 pub mod tables;
 pub mod timing;
+pub mod train_updates;
 
 // The commands.
 pub mod demo_cmd;
