@@ -5,11 +5,11 @@ use dynadreamer_core::sim::env::{
     DrivingEnv, EnvConfig, EnvError, ResetOptions, Scenario, VehicleChoice,
 };
 use dynadreamer_core::sim::expert::Expert;
+use dynadreamer_core::sim::idm::{idm_accel, mobil_accepts};
+use dynadreamer_core::sim::junction::TrafficIndex;
 use dynadreamer_core::sim::maps;
 use dynadreamer_core::sim::task::{reward, RewardConfig, RewardInput, Route};
-use dynadreamer_core::sim::traffic::{
-    idm_accel, mobil_accepts, EgoView, Npc, Traffic, TrafficConfig, TrafficIndex,
-};
+use dynadreamer_core::sim::traffic::{EgoView, Npc, Traffic, TrafficConfig};
 use dynadreamer_core::util::TrajectoryHash;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -430,7 +430,7 @@ fn waiting_car(
     next: usize,
     to_line: f64,
 ) -> Npc {
-    let stop = map.lanes[lane].length() - dynadreamer_core::sim::traffic::STOP_LINE_SETBACK;
+    let stop = map.lanes[lane].length() - dynadreamer_core::sim::idm::STOP_LINE_SETBACK;
     Npc {
         lane,
         s: stop - to_line,

@@ -36,7 +36,7 @@ pub use crate::nn::Params;
 use crate::sim::fleet;
 
 pub use crate::sim::chassis::{ACTION_DIM, STATE_DIM};
-pub use crate::sim::fleet::{theta_f32, THETA_DIM};
+pub use crate::sim::theta::{theta_f32, THETA_DIM};
 
 /// Which model the same code builds (DESIGN.md §4 ablations).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

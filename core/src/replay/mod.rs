@@ -11,9 +11,9 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Result, Tensor};
 
 use crate::sim::chassis::{ACTION_DIM, STATE_DIM};
-use crate::sim::fleet::{theta_f32, THETA_DIM};
 use crate::sim::privileged::FEATURES;
 use crate::sim::task::EndEvent;
+use crate::sim::theta::{theta_f32, THETA_DIM};
 
 /// One episode's slice of the dataset.
 #[derive(Clone, Debug, PartialEq)]

@@ -14,10 +14,11 @@ use serde::{Deserialize, Serialize};
 use super::bev::{BevRenderer, WorldBox};
 use super::chassis::{Action, ActionError, Chassis, EgoState};
 use super::fleet::{self, SpecError, Theta, VehicleInstance, VehicleSpec};
+use super::junction::TrafficIndex;
 use super::maps;
 use super::road::{MapError, RoadMap};
 use super::task::{reward, EndEvent, RewardConfig, RewardInput, RewardTerms, Route, RouteState};
-use super::traffic::{self, EgoView, Traffic, TrafficConfig, TrafficIndex};
+use super::traffic::{self, EgoView, Traffic, TrafficConfig};
 
 /// The paper's two scenarios.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

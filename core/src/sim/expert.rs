@@ -8,9 +8,10 @@ use glam::DVec2;
 
 use super::chassis::{Action, Chassis};
 use super::env::DrivingEnv;
+use super::idm::{admission_distance, approach_speed, idm_accel, MAX_BRAKE};
 use super::road::LaneId;
 use super::task::Waypoint;
-use super::traffic::{admission_distance, approach_speed, idm_accel, Asker, Traffic, MAX_BRAKE};
+use super::traffic::{Asker, Traffic};
 
 /// Lateral acceleration the expert accepts in curves (m/s²), before the friction cap.
 pub const EXPERT_LATERAL_ACCEL: f64 = 3.0;

@@ -1,16 +1,12 @@
 //! Background traffic (paper Section VI-A: "background traffic flow governed by the IDM and
 //! MOBIL models"; DESIGN.md §3 "Traffic").
 //!
-//! - IDM car following: a = a_max·[1 − (v/v0)^δ − (s*/s)²], s* = s0 + v·T + v·Δv/(2√(a_max·b)),
-//!   with highway-env's constants (a_max 3 m/s², b 5 m/s², δ 4, T 1.5 s, s0 5 m gap).
-//! - MOBIL lane changes, re-decided every second: change when the own acceleration gain
-//!   (politeness 0) passes 0.2 m/s² and the new follower would not have to brake harder than
-//!   2 m/s².
+//! - IDM car following and MOBIL lane changes (the models and constants: [`super::idm`]).
 //! - Junctions: a vehicle may enter a connector only when no vehicle is on, or has been
 //!   granted, a conflicting connector (crossing, or merging into the same lane), first come
 //!   first served, and when its exit has room. Lanes marked `yield_at_end` (roundabout entries,
 //!   on-ramps) give way to the other lanes feeding their successor: circulating traffic has
-//!   priority.
+//!   priority. The per-map conflicts and stop points: [`super::junction`].
 //! - Vehicles spawn around the ego, out of its view, and are recycled when far away, so the
 //!   density stays constant; collisions are oriented-rectangle (SAT) tests after a distance
 //!   broad phase.
@@ -22,82 +18,10 @@ use serde::{Deserialize, Serialize};
 
 use super::bev::WorldBox;
 use super::chassis::STEP_DT;
+use super::idm::*;
+use super::junction::{TrafficIndex, LONG_VEHICLE};
 use super::road::{LaneId, RoadMap};
 use crate::util::uniform;
-
-/// IDM and MOBIL constants (DESIGN.md §3, from highway-env).
-pub const IDM_ACCEL: f64 = 3.0;
-pub const IDM_DECEL: f64 = 5.0;
-pub const IDM_DELTA: f64 = 4.0;
-pub const IDM_TIME_GAP: f64 = 1.5;
-pub const IDM_MIN_GAP: f64 = 5.0;
-pub const MOBIL_POLITENESS: f64 = 0.0;
-pub const MOBIL_THRESHOLD: f64 = 0.2;
-pub const MOBIL_SAFE_DECEL: f64 = 2.0;
-pub const MOBIL_PERIOD: f64 = 1.0;
-/// Hardest braking an NPC applies (m/s²).
-pub const MAX_BRAKE: f64 = 9.0;
-/// Lateral acceleration NPCs accept in curves (m/s²): sets their curve speed.
-pub const CURVE_LATERAL_ACCEL: f64 = 2.5;
-/// How far ahead (m) vehicles look for leaders and stop lines.
-pub const LOOKAHEAD: f64 = 80.0;
-/// Lateral speed of a lane change (m/s).
-pub const LANE_CHANGE_RATE: f64 = 1.2;
-/// Distance (m) of a junction's stop line before the end of the approach lane.
-pub const STOP_LINE_SETBACK: f64 = 3.0;
-/// Gap (s) a yielding vehicle needs before the priority traffic reaches the merge.
-pub const MERGE_TIME_GAP: f64 = 4.0;
-/// Gap (s) a vehicle without right of way needs before priority traffic reaches the junction.
-pub const JUNCTION_TIME_GAP: f64 = 2.5;
-/// Wait (s) at a junction after which a vehicle without right of way is let in: priority
-/// traffic that can still stop gives way to it, so no one waits forever behind a busy stream.
-pub const JUNCTION_PATIENCE: f64 = 8.0;
-
-/// Deceleration (m/s²) drivers plan with when slowing for curves ahead and stops.
-pub const COMFORT_DECEL: f64 = 2.0;
-
-/// Highest speed (m/s) from which a driver can slow at [`COMFORT_DECEL`] to `target` within
-/// `distance` m: √(target² + 2·b·d).
-pub fn approach_speed(target: f64, distance: f64) -> f64 {
-    libm::sqrt(target * target + 2.0 * COMFORT_DECEL * distance)
-}
-
-/// Distance (m) before a guarded lane end at which a vehicle at speed `v` asks to go on: the
-/// braking distance at 3.5 m/s² plus 3 m, so grants are held no longer than needed.
-pub fn admission_distance(v: f64) -> f64 {
-    3.0 + v * v / (2.0 * 3.5)
-}
-
-/// IDM acceleration for speed `v`, desired speed `v0`, and a leader `gap` m ahead (bumper to
-/// bumper) moving at `leader_speed` (None: free road).
-pub fn idm_accel(v: f64, v0: f64, leader: Option<(f64, f64)>) -> f64 {
-    let v0 = v0.max(0.1);
-    let ratio = v / v0;
-    let free = 1.0 - ratio * ratio * ratio * ratio;
-    let interaction = match leader {
-        Some((gap, leader_speed)) => {
-            let dv = v - leader_speed;
-            let s_star = IDM_MIN_GAP
-                + (v * IDM_TIME_GAP + v * dv / (2.0 * libm::sqrt(IDM_ACCEL * IDM_DECEL))).max(0.0);
-            let g = gap.max(0.1);
-            (s_star / g) * (s_star / g)
-        }
-        None => 0.0,
-    };
-    IDM_ACCEL * (free - interaction)
-}
-
-/// MOBIL decision: change when `gain` = a_new − a_old + p·(follower terms) passes the
-/// threshold and the new follower's acceleration stays above −b_safe.
-pub fn mobil_accepts(
-    a_old: f64,
-    a_new: f64,
-    new_follower_accel_after: f64,
-    follower_gain: f64,
-) -> bool {
-    new_follower_accel_after >= -MOBIL_SAFE_DECEL
-        && a_new - a_old + MOBIL_POLITENESS * follower_gain > MOBIL_THRESHOLD
-}
 
 /// Traffic configuration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -155,161 +79,6 @@ pub struct Occupant {
     pub length: f64,
     /// Index into `npcs`, or `None` for the ego.
     pub npc: Option<usize>,
-}
-
-/// Vehicles longer than this (m) sweep a wider path through junctions (buses, trucks).
-pub const LONG_VEHICLE: f64 = 7.0;
-
-/// Two junction lanes whose paths come close. A vehicle on `lane` has cleared the conflict
-/// once past `clear` (arc length on `lane`, m): `clear_car` when both vehicles are cars
-/// (centrelines within 3.2 m; `None` when only long vehicles conflict), `clear_wide` when one
-/// is a long vehicle (centrelines within 4.8 m).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Conflict {
-    pub lane: LaneId,
-    pub clear_car: Option<f64>,
-    pub clear_wide: f64,
-}
-
-impl Conflict {
-    fn clear(&self, long: bool) -> Option<f64> {
-        if long {
-            Some(self.clear_wide)
-        } else {
-            self.clear_car
-        }
-    }
-}
-
-/// Per-map data traffic derives once: junction conflicts and spawn points.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct TrafficIndex {
-    /// For each lane: the junction lanes it conflicts with (empty for ordinary lanes).
-    pub conflicts: Vec<Vec<Conflict>>,
-    /// Candidate spawn points every 5 m along every ordinary lane: (lane, s, position).
-    pub spawn_points: Vec<(LaneId, f64, DVec2)>,
-    /// For lanes that yield at their end: the arc length where they first come within reach
-    /// of the priority traffic they merge with. The gap must be accepted before it.
-    pub yield_point: Vec<Option<f64>>,
-}
-
-impl TrafficIndex {
-    /// Two connectors of one junction conflict when their centrelines come within 2.5 m of
-    /// each other, or when they feed the same lane; not when they leave the same lane (they
-    /// diverge, and the incoming lane already orders them). Ring lanes are excluded: yielding
-    /// handles them.
-    pub fn new(map: &RoadMap) -> Self {
-        let n = map.lanes.len();
-        let mut conflicts = vec![Vec::new(); n];
-        let is_ring = |id: LaneId| {
-            let l = &map.lanes[id];
-            l.junction.is_some() && (l.left.is_some() || l.right.is_some())
-        };
-        let samples: Vec<Vec<DVec2>> = map
-            .lanes
-            .iter()
-            .map(|l| {
-                let len = l.length();
-                let k = (len / 1.0).ceil().max(1.0) as usize;
-                (0..=k)
-                    .map(|i| l.center(len * i as f64 / k as f64).pos)
-                    .collect()
-            })
-            .collect();
-        for a in 0..n {
-            let Some(ja) = map.lanes[a].junction else {
-                continue;
-            };
-            if is_ring(a) {
-                continue;
-            }
-            for b in 0..n {
-                if a == b || map.lanes[b].junction != Some(ja) || is_ring(b) {
-                    continue;
-                }
-                let (la, lb) = (&map.lanes[a], &map.lanes[b]);
-                if la.predecessors.iter().any(|p| lb.predecessors.contains(p)) {
-                    continue;
-                }
-                let merge = la.successors.iter().any(|s| lb.successors.contains(s));
-                // Last sample of b within reach of a's path: b has cleared the conflict after it.
-                let clear_within = |reach: f64| {
-                    if merge {
-                        return Some(lb.length() + 3.0);
-                    }
-                    let last_close = samples[b].iter().rposition(|q| {
-                        samples[a]
-                            .iter()
-                            .any(|p| (*p - *q).length_squared() < reach * reach)
-                    });
-                    last_close.map(|k| lb.length() * k as f64 / (samples[b].len() - 1) as f64 + 3.0)
-                };
-                if let Some(clear_wide) = clear_within(4.8) {
-                    conflicts[a].push(Conflict {
-                        lane: b,
-                        clear_car: clear_within(3.2),
-                        clear_wide,
-                    });
-                }
-            }
-        }
-        let mut spawn_points = Vec::new();
-        for (id, lane) in map.lanes.iter().enumerate() {
-            if lane.junction.is_some() {
-                continue;
-            }
-            let mut s = 4.0;
-            while s < lane.length() - 4.0 {
-                spawn_points.push((id, s, lane.center(s).pos));
-                s += 5.0;
-            }
-        }
-        let mut yield_point = vec![None; n];
-        for (id, lane) in map.lanes.iter().enumerate() {
-            if !lane.yield_at_end {
-                continue;
-            }
-            let mut priority_path: Vec<DVec2> = Vec::new();
-            for &succ in &lane.successors {
-                priority_path.extend(samples[succ].iter().take(12));
-                // Other yielding feeders (the neighbouring entry) are mutexed as junction conflicts.
-                for &feeder in &map.lanes[succ].predecessors {
-                    if feeder != id && !map.lanes[feeder].yield_at_end {
-                        priority_path.extend(&samples[feeder]);
-                    }
-                }
-            }
-            let reach = 3.2 * 3.2;
-            let first_close = samples[id].iter().position(|p| {
-                priority_path
-                    .iter()
-                    .any(|q| (*p - *q).length_squared() < reach)
-            });
-            let k = first_close.unwrap_or(samples[id].len() - 1);
-            yield_point[id] = Some(lane.length() * k as f64 / (samples[id].len() - 1) as f64);
-        }
-        Self {
-            conflicts,
-            spawn_points,
-            yield_point,
-        }
-    }
-
-    /// Where a vehicle at arc length `s` on `lane`, heading for `next`, must hold permission to
-    /// go on: the lane's end before a junction, the yield point of a merging lane. `None` when
-    /// no permission is needed.
-    pub fn stop_point(&self, map: &RoadMap, lane: LaneId, s: f64, next: LaneId) -> Option<f64> {
-        let (from, to) = (&map.lanes[lane], &map.lanes[next]);
-        if to.junction.is_some() && from.junction.is_none() {
-            // Stop lines sit back from the junction so turning long vehicles can sweep past.
-            Some((from.length() - STOP_LINE_SETBACK).max(s.min(from.length())))
-        } else if from.yield_at_end {
-            // Past the point without permission (entered the lane beyond it): stop where it is.
-            self.yield_point[lane].map(|p| p.max(s - 0.1))
-        } else {
-            None
-        }
-    }
 }
 
 /// Who asks to enter a junction lane: an NPC (by index) or the ego (`npc: None`), its body
