@@ -11,7 +11,7 @@ use dynadreamer_core::egodyn::data::{collect, Exploration};
 use dynadreamer_core::egodyn::online::OnlineIdentifier;
 use dynadreamer_core::egodyn::train::Trainer;
 use dynadreamer_core::egodyn::{EgoDynConfig, EgoDynamics, Normaliser, RolloutContext, Variant};
-use dynadreamer_core::replay::Dataset;
+use dynadreamer_core::replay::{Dataset, Recorded};
 use dynadreamer_core::sim::env::VehicleChoice;
 use dynadreamer_core::sim::fleet::Theta;
 use serde::Serialize;
@@ -174,14 +174,17 @@ pub fn collect_with_agent(
                     &mut actor_rng,
                 )?;
                 let step = env.step([action[0] as f64, action[1] as f64])?;
-                data.record_step(state, action, step.reward as f32, &[]);
-                obs = step.obs;
-                state = step.info.ego.to_array().map(|x| x as f32);
-                if let Some(end) = step.info.end {
-                    let scenario = env.config.scenario.name();
-                    data.end_episode(state, &[], end, &info.theta, &info.vehicle, scenario);
+                let from = Recorded {
+                    state,
+                    action,
+                    frame: &[],
+                    privileged: None,
+                };
+                state = data.record_transition(from, &step, &info, env.config.scenario.name());
+                if step.info.end.is_some() {
                     break;
                 }
+                obs = step.obs;
             }
             on_episode(episode);
             done.push((episode, data));

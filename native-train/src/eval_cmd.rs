@@ -11,7 +11,7 @@ use std::path::Path;
 use anyhow::{bail, Result};
 use candle_core::Device;
 use dynadreamer_core::metrics;
-use dynadreamer_core::replay::Dataset;
+use dynadreamer_core::replay::{Dataset, Recorded};
 use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario, VehicleChoice};
 use dynadreamer_core::sim::task::EndEvent;
 use rand::SeedableRng;
@@ -37,26 +37,32 @@ fn evaluate_condition(
     episodes: usize,
     seed: u64,
 ) -> Result<(ConditionMetrics, EpisodeTrace)> {
-    let c = &run.config;
-    let scenario = Scenario::parse(&c.run.scenario).map_err(anyhow::Error::msg)?;
-    let image = c.wm.tokenizer.image;
-    let mut env = DrivingEnv::new(EnvConfig::new(scenario).with_bev_size(image))?;
-    let options = ResetOptions {
-        vehicle: condition_vehicle(condition)?,
-        randomise: true,
+    let mut m = unmeasured(episodes);
+    let driven = drive_condition(run, condition, episodes, seed, &mut m)?;
+    m.heading_error = metrics::mean(&driven.heading);
+    m.lateral_deviation = metrics::mean(&driven.lateral);
+    m.jerk = metrics::mean(&driven.jerk);
+    m.speed = metrics::mean(&driven.speed);
+    let mean_or_unmeasured = |xs: &[f64]| {
+        if xs.is_empty() {
+            f64::NAN
+        } else {
+            metrics::mean(xs)
+        }
     };
-    let pilot = Pilot {
-        wm: &run.wm,
-        actor: Some(run.agent.actor()),
-        ego: run.ego.as_ref(),
-    };
-    let mut wm_rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe7a1);
-    let mut actor_rng = ChaCha8Rng::seed_from_u64(seed ^ 0xac7);
-    let mut data = Dataset::with_frames(image);
-    // Figures a condition cannot measure (no episode long enough for the world-model
-    // sequences, no ego-dynamics module for `storm`) stay NaN: null in eval.json.
+    m.continue_at_end = mean_or_unmeasured(&driven.continue_at_end);
+    m.continue_elsewhere = mean_or_unmeasured(&driven.continue_elsewhere);
+    m.reward_error = mean_or_unmeasured(&driven.reward_error);
+    model_metrics(run, &driven.data, episodes, seed, &mut m)?;
+    Ok((m, driven.trace))
+}
+
+/// A condition's metrics before measuring: the figures a condition cannot measure (no episode
+/// long enough for the world-model sequences, no ego-dynamics module for `storm`) stay NaN,
+/// null in eval.json.
+fn unmeasured(episodes: usize) -> ConditionMetrics {
     let nan = f64::NAN;
-    let mut m = ConditionMetrics {
+    ConditionMetrics {
         episodes,
         psnr: nan,
         bev_mae: nan,
@@ -73,18 +79,60 @@ fn evaluate_condition(
         param_log_mse: nan,
         param_consistency: nan,
         ..Default::default()
+    }
+}
+
+/// What driving a condition's episodes logs: every step's driving figures and head errors,
+/// the episodes themselves, and episode 0's trace.
+#[derive(Default)]
+struct Driven {
+    data: Dataset,
+    heading: Vec<f64>,
+    lateral: Vec<f64>,
+    jerk: Vec<f64>,
+    speed: Vec<f64>,
+    continue_at_end: Vec<f64>,
+    continue_elsewhere: Vec<f64>,
+    reward_error: Vec<f64>,
+    trace: EpisodeTrace,
+}
+
+/// Drives the condition's episodes with the mean action; the end rates and the reward go into
+/// `m`, everything else into the returned log.
+fn drive_condition(
+    run: &TrainedRun,
+    condition: &str,
+    episodes: usize,
+    seed: u64,
+    m: &mut ConditionMetrics,
+) -> Result<Driven> {
+    let c = &run.config;
+    let scenario = Scenario::parse(&c.run.scenario).map_err(anyhow::Error::msg)?;
+    let image = c.wm.tokenizer.image;
+    let mut env = DrivingEnv::new(EnvConfig::new(scenario).with_bev_size(image))?;
+    let options = ResetOptions {
+        vehicle: condition_vehicle(condition)?,
+        randomise: true,
     };
-    let (mut heading, mut lateral, mut jerk, mut speed) = (vec![], vec![], vec![], vec![]);
-    let (mut continue_at_end, mut continue_elsewhere, mut reward_error) = (vec![], vec![], vec![]);
-    let mut trace = EpisodeTrace::default();
+    let pilot = Pilot {
+        wm: &run.wm,
+        actor: Some(run.agent.actor()),
+        ego: run.ego.as_ref(),
+    };
+    let mut wm_rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe7a1);
+    let mut actor_rng = ChaCha8Rng::seed_from_u64(seed ^ 0xac7);
+    let mut d = Driven {
+        data: Dataset::with_frames(image),
+        ..Default::default()
+    };
     for episode in 0..episodes {
         let (mut obs, info) = env.reset(seed + episode as u64, &options)?;
         let mut driver = Driver::new(c.wm.width, &Device::Cpu)?;
         let mut state = info.ego.to_array().map(|x| x as f32);
         let mut total = 0.0;
         if episode == 0 {
-            trace.vehicle = info.vehicle.clone();
-            trace.theta_true = dynadreamer_core::egodyn::theta_f32(&info.theta);
+            d.trace.vehicle = info.vehicle.clone();
+            d.trace.theta_true = dynadreamer_core::egodyn::theta_f32(&info.theta);
         }
         loop {
             let action = pilot.act(
@@ -98,41 +146,39 @@ fn evaluate_condition(
             let step = env.step([action[0] as f64, action[1] as f64])?;
             let (predicted_reward, predicted_continue) =
                 run.wm.reward_and_continue(driver.hidden())?;
-            reward_error.push(
+            d.reward_error.push(
                 (predicted_reward.flatten_all()?.to_vec1::<f32>()?[0] as f64 - step.reward).abs(),
             );
             let predicted_continue = predicted_continue.flatten_all()?.to_vec1::<f32>()?[0] as f64;
             if step.info.end.is_some_and(|e| e.terminated()) {
-                continue_at_end.push(predicted_continue);
+                d.continue_at_end.push(predicted_continue);
             } else {
-                continue_elsewhere.push(predicted_continue);
+                d.continue_elsewhere.push(predicted_continue);
             }
             if episode == 0 {
-                trace.theta_hat.extend(driver.theta_hat);
-                trace.lateral_deviation.push(step.info.lateral_deviation);
-                trace.heading_error.push(step.info.heading_error);
-                trace.actions.push(action);
+                d.trace.theta_hat.extend(driver.theta_hat);
+                d.trace.lateral_deviation.push(step.info.lateral_deviation);
+                d.trace.heading_error.push(step.info.heading_error);
+                d.trace.actions.push(action);
                 if let Some(end) = step.info.end {
-                    trace.end = format!("{end:?}").to_lowercase();
+                    d.trace.end = format!("{end:?}").to_lowercase();
                 }
             }
-            data.record_step(state, action, step.reward as f32, &obs.bev);
             total += step.reward;
-            heading.push(step.info.heading_error.abs());
-            lateral.push(step.info.lateral_deviation.abs());
-            jerk.push(step.info.jerk);
-            speed.push(step.info.speed);
+            d.heading.push(step.info.heading_error.abs());
+            d.lateral.push(step.info.lateral_deviation.abs());
+            d.jerk.push(step.info.jerk);
+            d.speed.push(step.info.speed);
+            let end = step.info.end;
+            let from = Recorded {
+                state,
+                action,
+                frame: &obs.bev,
+                privileged: None,
+            };
+            state = (d.data).record_transition(from, &step, &info, scenario.name());
             obs = step.obs;
-            state = step.info.ego.to_array().map(|x| x as f32);
-            if let Some(end) = step.info.end {
-                data.end_episode(
-                    state,
-                    &obs.bev,
-                    end,
-                    &info.theta,
-                    &info.vehicle,
-                    scenario.name(),
-                );
+            if let Some(end) = end {
                 let share = 1.0 / episodes as f64;
                 match end {
                     EndEvent::Arrival => m.success += share,
@@ -151,20 +197,17 @@ fn evaluate_condition(
             }
         }
     }
-    m.heading_error = metrics::mean(&heading);
-    m.lateral_deviation = metrics::mean(&lateral);
-    m.jerk = metrics::mean(&jerk);
-    m.speed = metrics::mean(&speed);
-    let mean_or_unmeasured = |xs: &[f64]| {
-        if xs.is_empty() {
-            nan
-        } else {
-            metrics::mean(xs)
-        }
-    };
-    m.continue_at_end = mean_or_unmeasured(&continue_at_end);
-    m.continue_elsewhere = mean_or_unmeasured(&continue_elsewhere);
-    m.reward_error = mean_or_unmeasured(&reward_error);
+    Ok(d)
+}
+
+/// The world model's and the identifier's figures on the driven episodes.
+fn model_metrics(
+    run: &TrainedRun,
+    data: &Dataset,
+    episodes: usize,
+    seed: u64,
+    m: &mut ConditionMetrics,
+) -> Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5e9);
     let long_enough = data
         .episodes
@@ -173,13 +216,13 @@ fn evaluate_condition(
     if long_enough && crate::metrics::evaluable(&run.wm.config) {
         let wm_ego = run.ego.as_ref();
         let split =
-            crate::metrics::split_metrics(&run.wm, &data, wm_ego, episodes.clamp(1, 32), &mut rng)?;
+            crate::metrics::split_metrics(&run.wm, data, wm_ego, episodes.clamp(1, 32), &mut rng)?;
         m.psnr = split.psnr;
         m.bev_mae = split.mae;
         m.kl = split.kl_prior_posterior;
     }
     if let Some(ego) = &run.ego {
-        let id = crate::metrics::id_metrics(ego, &data)?;
+        let id = crate::metrics::id_metrics(ego, data)?;
         m.param_rel_err = id.rel_err;
         m.param_log_mse = id.log_mse;
         m.param_consistency = id.consistency;
@@ -188,7 +231,7 @@ fn evaluate_condition(
         m.param_predicted = id.predicted;
         let mae = crate::metrics::horizon_mae(
             ego,
-            &data,
+            data,
             dynadreamer_core::egodyn::RolloutContext::Refreshed,
         )?;
         m.state_mae = StateMae {
@@ -202,7 +245,7 @@ fn evaluate_condition(
             .map(|(name, h)| (name.clone(), h[2]))
             .collect();
     }
-    Ok((m, trace))
+    Ok(())
 }
 
 /// `eval --run DIR`: every condition of `conditions`, `episodes` each; writes `DIR/eval.json`.

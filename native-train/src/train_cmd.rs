@@ -19,7 +19,7 @@ use dynadreamer_core::egodyn::train::Trainer;
 use dynadreamer_core::egodyn::EgoDynamics;
 use dynadreamer_core::nn::Params;
 use dynadreamer_core::optim::{Adam, AdamState};
-use dynadreamer_core::replay::Dataset;
+use dynadreamer_core::replay::{Dataset, Recorded};
 use dynadreamer_core::sim::env::{
     DrivingEnv, EnvConfig, Info, Observation, ResetOptions, Scenario, VehicleChoice,
 };
@@ -357,17 +357,23 @@ impl<'c> OnlineLoop<'c> {
         let action = self.choose_action()?;
         let here = privileged_features(&self.env).context("the episode has not been reset")?;
         let result = self.env.step([action[0] as f64, action[1] as f64])?;
-        self.replay
-            .record_step(self.state, action, result.reward as f32, &self.obs.bev);
-        self.replay.record_privileged(here);
+        let from = Recorded {
+            state: self.state,
+            action,
+            frame: &self.obs.bev,
+            privileged: Some(here),
+        };
+        let info = self
+            .info
+            .as_ref()
+            .context("the episode has not been reset")?;
+        self.state = (self.replay).record_transition(from, &result, info, self.scenario.name());
         self.episode_return += result.reward;
         self.driver.previous_action = action;
-        self.state = result.info.ego.to_array().map(|x| x as f32);
-        let end = result.info.end;
-        let length = result.info.step;
-        self.obs = result.obs;
-        if let Some(end) = end {
-            self.end_episode(step, end, length)?;
+        if let Some(end) = result.info.end {
+            self.end_episode(step, end, result.info.step)?;
+        } else {
+            self.obs = result.obs;
         }
         self.seconds_env += t_env.elapsed().as_secs_f64();
         Ok(())
@@ -482,19 +488,12 @@ impl<'c> OnlineLoop<'c> {
         )?)
     }
 
-    /// Closes the episode that ended at loop step `step` after `length` env steps: the replay
-    /// gets its last state and trims to capacity, the log its line, and the next one starts.
+    /// After the episode that ended at loop step `step` after `length` env steps (the replay
+    /// closed it): the replay gets the last state's privileged row and trims to capacity, the
+    /// log its line, and the next episode starts.
     fn end_episode(&mut self, step: usize, end: EndEvent, length: u32) -> Result<()> {
         let rc = &self.config.run;
         let info = self.info.take().context("the episode has not been reset")?;
-        self.replay.end_episode(
-            self.state,
-            &self.obs.bev,
-            end,
-            &info.theta,
-            &info.vehicle,
-            self.scenario.name(),
-        );
         self.replay.record_privileged(
             privileged_features(&self.env).context("the episode has not been reset")?,
         );

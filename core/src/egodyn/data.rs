@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::loss::Batch;
 use super::{ACTION_DIM, STATE_DIM, THETA_DIM};
-use crate::replay::Dataset;
+use crate::replay::{Dataset, Recorded};
 use crate::sim::env::{DrivingEnv, EnvConfig, EnvError, ResetOptions, Scenario, VehicleChoice};
 use crate::sim::expert::Expert;
 use crate::util::standard_normal as normal;
@@ -145,14 +145,17 @@ fn collect_episode(
             (a.steer() + noise[1]).clamp(-1.0, 1.0),
         ];
         let step = env.step(action)?;
-        data.record_step(state, action.map(|x| x as f32), step.reward as f32, &frame);
-        frame = step.obs.bev;
-        state = step.info.ego.to_array().map(|x| x as f32);
-        if let Some(end) = step.info.end {
-            let scenario = env.config.scenario.name();
-            data.end_episode(state, &frame, end, &info.theta, &info.vehicle, scenario);
+        let from = Recorded {
+            state,
+            action: action.map(|x| x as f32),
+            frame: &frame,
+            privileged: None,
+        };
+        state = data.record_transition(from, &step, &info, env.config.scenario.name());
+        if step.info.end.is_some() {
             return Ok(data);
         }
+        frame = step.obs.bev;
     }
 }
 

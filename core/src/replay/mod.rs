@@ -11,6 +11,7 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Result, Tensor};
 
 use crate::sim::chassis::{ACTION_DIM, STATE_DIM};
+use crate::sim::env::{Info, Step};
 use crate::sim::privileged::FEATURES;
 use crate::sim::task::EndEvent;
 use crate::sim::theta::{theta_f32, THETA_DIM};
@@ -47,6 +48,16 @@ pub struct Dataset {
     episode_of: Vec<u32>,
     /// Bumped whenever the set of closed episodes changes (a sampler's cue to re-index).
     revision: u64,
+}
+
+/// Where an env step was taken from: x_t, the action executed there, the BEV seen there (ignored
+/// by a replay without frames) and, for a replay that logs it, the privileged state there.
+#[derive(Clone, Copy, Debug)]
+pub struct Recorded<'a> {
+    pub state: [f32; STATE_DIM],
+    pub action: [f32; ACTION_DIM],
+    pub frame: &'a [u8],
+    pub privileged: Option<[f32; FEATURES]>,
 }
 
 fn data_error(message: String) -> candle_core::Error {
@@ -121,6 +132,29 @@ impl Dataset {
         let e = (self.episodes.len() - 1) as u32;
         self.episode_of.resize(self.states.len(), e);
         self.revision += 1;
+    }
+
+    /// Records one env step taken from `from` (see [`Recorded`]) with the step's reward and,
+    /// when the step ended the episode, closes it with the step's state and BEV and the
+    /// episode's θ* and vehicle. Returns x_{t+1}, the state the step reached. Every driver that
+    /// logs an episode (training, evaluation, collection) records through here.
+    pub fn record_transition(
+        &mut self,
+        from: Recorded<'_>,
+        step: &Step,
+        episode: &Info,
+        scenario: &str,
+    ) -> [f32; STATE_DIM] {
+        self.record_step(from.state, from.action, step.reward as f32, from.frame);
+        if let Some(row) = from.privileged {
+            self.record_privileged(row);
+        }
+        let next = step.info.ego.to_array().map(|x| x as f32);
+        if let Some(end) = step.info.end {
+            let (theta, vehicle) = (&episode.theta, &episode.vehicle);
+            self.end_episode(next, &step.obs.bev, end, theta, vehicle, scenario);
+        }
+        next
     }
 
     /// Drops the oldest closed episodes until at most `capacity` steps remain (a replay
