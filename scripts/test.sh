@@ -44,6 +44,9 @@ cargo fmt --all --check
 step "imports: no command imports another, no two files import each other"
 scripts/check-imports.sh
 
+step "sizes: no Rust file over 800 lines, no function over 150"
+scripts/check-sizes.sh
+
 step "cargo clippy"
 cargo clippy --workspace --all-targets -- -D warnings
 

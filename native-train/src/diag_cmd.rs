@@ -340,24 +340,8 @@ pub fn probe_cmd(weights: &Path, episodes: usize, steer_sigma: f64) -> Result<Pr
     }
     if head_reads.iter().all(|r| !r.is_empty()) {
         let test = test_from..episodes;
-        for k in 0..3 {
-            let (mut squared, mut n) = (0.0f64, 0usize);
-            // The [z, h] probe's row of the same target: the same held-out frames.
-            let mean_rmse = rows[k].mean_rmse;
-            for e in test.clone() {
-                for (read, truth) in head_reads[e].chunks(3).zip(frames[e].1.chunks(3)) {
-                    squared += (read[k] as f64 - truth[k] as f64).powi(2);
-                    n += 1;
-                }
-            }
-            rows.push(ProbeRow {
-                inputs: "privileged head".into(),
-                target: PROBE_TARGETS[k].into(),
-                rmse: (squared / n.max(1) as f64).sqrt(),
-                mean_rmse,
-                lambda: 0.0,
-            });
-        }
+        let head = head_rows(&head_reads[test.clone()], &frames[test], &rows[..3]);
+        rows.extend(head);
     }
     Ok(ProbeReport {
         weights: weights.display().to_string(),
@@ -367,6 +351,34 @@ pub fn probe_cmd(weights: &Path, episodes: usize, steer_sigma: f64) -> Result<Pr
         steer_sigma,
         rows,
     })
+}
+
+/// The privileged head's own error on the held-out episodes: its reading (`reads`, 3 per frame)
+/// against the targets of `frames`, beside the mean's error of the `[z, h]` probe's rows
+/// (`probe_rows`, one per target: the same held-out frames).
+fn head_rows(
+    reads: &[Vec<f32>],
+    frames: &[(Vec<f32>, Vec<f32>)],
+    probe_rows: &[ProbeRow],
+) -> Vec<ProbeRow> {
+    (0..3)
+        .map(|k| {
+            let (mut squared, mut n) = (0.0f64, 0usize);
+            for (episode_reads, (_, targets)) in reads.iter().zip(frames) {
+                for (read, truth) in episode_reads.chunks(3).zip(targets.chunks(3)) {
+                    squared += (read[k] as f64 - truth[k] as f64).powi(2);
+                    n += 1;
+                }
+            }
+            ProbeRow {
+                inputs: "privileged head".into(),
+                target: PROBE_TARGETS[k].into(),
+                rmse: (squared / n.max(1) as f64).sqrt(),
+                mean_rmse: probe_rows[k].mean_rmse,
+                lambda: 0.0,
+            }
+        })
+        .collect()
 }
 
 /// What `diag clone` reports: an actor behaviour-cloned on privileged features from

@@ -128,21 +128,109 @@ fn row(cells: &[String]) -> String {
     format!("| {} |\n", cells.join(" | "))
 }
 
+/// A run as the tables name it: method, env steps and the run folder's name (not its path:
+/// the tables are committed and read elsewhere).
+fn label((dir, r): &(String, EvalReport)) -> String {
+    let run = std::path::Path::new(dir)
+        .file_name()
+        .map_or(dir.clone(), |n| n.to_string_lossy().into_owned());
+    format!(
+        "{} ({} env steps, `{run}`)",
+        method(&r.variant),
+        r.env_steps
+    )
+}
+
 /// The markdown tables of `runs` (label, report).
 pub fn tables(runs: &[(String, EvalReport)]) -> String {
     let mut out = String::new();
-    // The run folder's name, not its path: the tables are committed and read elsewhere.
-    let label = |(dir, r): &(String, EvalReport)| {
-        let run = std::path::Path::new(dir)
-            .file_name()
-            .map_or(dir.clone(), |n| n.to_string_lossy().into_owned());
-        format!(
-            "{} ({} env steps, `{run}`)",
-            method(&r.variant),
-            r.env_steps
-        )
-    };
+    main_results(&mut out, runs);
+    let paper_bev: Vec<(&str, &[f64])> = PAPER_BEV.iter().map(|(n, v)| (*n, &v[..])).collect();
+    pooled_table(
+        &mut out,
+        "World-model quality, pooled zero-shot S2+S3 (Table tab:bev)",
+        &[
+            ("KL(prior‖post)↓", |m| m.kl, 2),
+            ("BEV PSNR (dB)↑", |m| m.psnr, 2),
+            ("BEV MAE↓", |m| m.bev_mae, 4),
+        ],
+        runs,
+        &paper_bev,
+    );
+    heads(&mut out, runs);
+    pooled_table(
+        &mut out,
+        "Driving quality, pooled zero-shot S2+S3 (Fig. fig:driving_metrics)",
+        &[
+            ("lateral deviation (m)↓", |m| m.lateral_deviation, 3),
+            ("heading error (rad)↓", |m| m.heading_error, 3),
+            ("jerk (m/s³)↓", |m| m.jerk, 2),
+            ("speed (m/s)", |m| m.speed, 2),
+        ],
+        runs,
+        &[],
+    );
+    pooled_table(
+        &mut out,
+        "Zero-shot ego-state prediction MAE, pooled S2+S3 (Table tab:lowdim_zeroshot)",
+        &[
+            ("H1↓", |m| m.state_mae.h1, 3),
+            ("H3↓", |m| m.state_mae.h3, 3),
+            ("H5↓", |m| m.state_mae.h5, 3),
+        ],
+        runs,
+        &[("DynaDreamer", &PAPER_LOWDIM)],
+    );
+    out += "\nOur MAE is normalised per component by the fleet's state spread; the paper does not say how it normalises, so compare ratios (H5/H1), not levels.\n";
+    pooled_table(
+        &mut out,
+        "Chassis identification, pooled zero-shot S2+S3 (Table tab:param_summary)",
+        &[
+            ("Rel. Err.↓", |m| m.param_rel_err, 3),
+            ("Log MSE↓", |m| m.param_log_mse, 3),
+            ("Consist.↓", |m| m.param_consistency, 3),
+        ],
+        runs,
+        &[("DynaDreamer", &PAPER_PARAM)],
+    );
+    for run in runs {
+        param_detail(&mut out, run);
+    }
+    out
+}
 
+/// One column of a pooled table: its header, the metric, its decimals.
+type Column = (&'static str, fn(&ConditionMetrics) -> f64, usize);
+
+/// A table of metrics pooled over S2+S3, one row per run, then the paper's rows (name, values
+/// in the columns' order).
+fn pooled_table(
+    out: &mut String,
+    title: &str,
+    columns: &[Column],
+    runs: &[(String, EvalReport)],
+    paper: &[(&str, &[f64])],
+) {
+    let _ = writeln!(out, "\n## {title}\n");
+    let names: Vec<&str> = columns.iter().map(|c| c.0).collect();
+    let _ = writeln!(out, "| Method | {} |", names.join(" | "));
+    let _ = writeln!(out, "|---|{}", "---|".repeat(columns.len()));
+    for run in runs {
+        let mut cells = vec![label(run)];
+        cells.extend(
+            (columns.iter()).map(|&(_, metric, digits)| cell(pooled(&run.1, metric), digits)),
+        );
+        *out += &row(&cells);
+    }
+    for (name, values) in paper {
+        let mut cells = vec![format!("paper: {name}")];
+        cells.extend((columns.iter().zip(*values)).map(|(c, &x)| cell(x, c.2)));
+        *out += &row(&cells);
+    }
+}
+
+/// Table tab:main_results: S1/S2/S3 success, collision, out of lane, timeout, reward.
+fn main_results(out: &mut String, runs: &[(String, EvalReport)]) {
     let _ = writeln!(out, "## Task performance (Table tab:main_results)\n");
     let mut head = vec!["Scenario".to_string(), "Method".into()];
     for c in ["S1", "S2", "S3"] {
@@ -150,8 +238,8 @@ pub fn tables(runs: &[(String, EvalReport)]) -> String {
             head.push(format!("{c} {m}"));
         }
     }
-    out += &row(&head);
-    out += &row(&vec!["---".to_string(); head.len()]);
+    *out += &row(&head);
+    *out += &row(&vec!["---".to_string(); head.len()]);
     for run in runs {
         let r = &run.1;
         let mut cells = vec![r.scenario.clone(), label(run)];
@@ -171,7 +259,7 @@ pub fn tables(runs: &[(String, EvalReport)]) -> String {
                 None => cells.extend(std::iter::repeat_n("–".to_string(), 5)),
             }
         }
-        out += &row(&cells);
+        *out += &row(&cells);
     }
     for (scenario, name, values) in PAPER_MAIN {
         let mut cells = vec![scenario.to_string(), format!("paper: {name}")];
@@ -180,32 +268,12 @@ pub fn tables(runs: &[(String, EvalReport)]) -> String {
                 cells.push(cell(*x, if i == 4 { 0 } else { 2 }));
             }
         }
-        out += &row(&cells);
+        *out += &row(&cells);
     }
+}
 
-    let _ = writeln!(
-        out,
-        "\n## World-model quality, pooled zero-shot S2+S3 (Table tab:bev)\n"
-    );
-    out += "| Method | KL(prior‖post)↓ | BEV PSNR (dB)↑ | BEV MAE↓ |\n|---|---|---|---|\n";
-    for run in runs {
-        let r = &run.1;
-        out += &row(&[
-            label(run),
-            cell(pooled(r, |m| m.kl), 2),
-            cell(pooled(r, |m| m.psnr), 2),
-            cell(pooled(r, |m| m.bev_mae), 4),
-        ]);
-    }
-    for (name, [kl, psnr, mae]) in PAPER_BEV {
-        out += &row(&[
-            format!("paper: {name}"),
-            cell(kl, 2),
-            cell(psnr, 2),
-            cell(mae, 4),
-        ]);
-    }
-
+/// The continuation and reward heads on the driven episodes, per condition (not in the paper).
+fn heads(out: &mut String, runs: &[(String, EvalReport)]) {
     let _ = writeln!(
         out,
         "\n## World-model heads on the driven episodes (not in the paper)\n\n\
@@ -219,8 +287,8 @@ pub fn tables(runs: &[(String, EvalReport)]) -> String {
             head.push(format!("{c} {m}"));
         }
     }
-    out += &row(&head);
-    out += &row(&vec!["---".to_string(); head.len()]);
+    *out += &row(&head);
+    *out += &row(&vec!["---".to_string(); head.len()]);
     for run in runs {
         let mut cells = vec![label(run)];
         for c in ["S1", "S2", "S3"] {
@@ -233,108 +301,36 @@ pub fn tables(runs: &[(String, EvalReport)]) -> String {
                 None => cells.extend(std::iter::repeat_n("–".to_string(), 3)),
             }
         }
-        out += &row(&cells);
+        *out += &row(&cells);
     }
+}
 
+/// Table tab:param_detail for one run: θ* and θ̂ per parameter on S1, beside the paper's.
+fn param_detail(out: &mut String, run: &(String, EvalReport)) {
+    let Some(s1) = (run.1.conditions.get("S1")).filter(|m| !m.param_truth.is_empty()) else {
+        return;
+    };
     let _ = writeln!(
         out,
-        "\n## Driving quality, pooled zero-shot S2+S3 (Fig. fig:driving_metrics)\n"
+        "\n## Per-parameter identification on S1, {} (Table tab:param_detail)\n",
+        label(run)
     );
-    out += "| Method | lateral deviation (m)↓ | heading error (rad)↓ | jerk (m/s³)↓ | speed (m/s) |\n|---|---|---|---|---|\n";
-    for run in runs {
-        let r = &run.1;
-        out += &row(&[
-            label(run),
-            cell(pooled(r, |m| m.lateral_deviation), 3),
-            cell(pooled(r, |m| m.heading_error), 3),
-            cell(pooled(r, |m| m.jerk), 2),
-            cell(pooled(r, |m| m.speed), 2),
+    *out += "| Parameter | θ* (mean ± std) | θ̂ (mean ± std) | Rel. Err. | paper θ* | paper θ̂ | paper Rel. Err. |\n|---|---|---|---|---|---|---|\n";
+    for (name, p) in PAPER_DETAIL {
+        let [tm, ts] = s1.param_truth.get(name).copied().unwrap_or([f64::NAN; 2]);
+        let [pm, ps] = (s1.param_predicted.get(name).copied()).unwrap_or([f64::NAN; 2]);
+        let rel = (s1.param_rel_err_per_param.get(name).copied()).unwrap_or(f64::NAN);
+        let d = if tm.abs() >= 100.0 { 0 } else { 3 };
+        *out += &row(&[
+            name.to_string(),
+            format!("{} ± {}", cell(tm, d), cell(ts, d)),
+            format!("{} ± {}", cell(pm, d), cell(ps, d)),
+            cell(rel, 3),
+            format!("{} ± {}", cell(p[0], d), cell(p[1], d)),
+            format!("{} ± {}", cell(p[2], d), cell(p[3], d)),
+            cell(p[4], 3),
         ]);
     }
-
-    let _ = writeln!(
-        out,
-        "\n## Zero-shot ego-state prediction MAE, pooled S2+S3 (Table tab:lowdim_zeroshot)\n"
-    );
-    out += "| Method | H1↓ | H3↓ | H5↓ |\n|---|---|---|---|\n";
-    for run in runs {
-        let r = &run.1;
-        out += &row(&[
-            label(run),
-            cell(pooled(r, |m| m.state_mae.h1), 3),
-            cell(pooled(r, |m| m.state_mae.h3), 3),
-            cell(pooled(r, |m| m.state_mae.h5), 3),
-        ]);
-    }
-    out += &row(&[
-        "paper: DynaDreamer".into(),
-        cell(PAPER_LOWDIM[0], 3),
-        cell(PAPER_LOWDIM[1], 3),
-        cell(PAPER_LOWDIM[2], 3),
-    ]);
-    out += "\nOur MAE is normalised per component by the fleet's state spread; the paper does not say how it normalises, so compare ratios (H5/H1), not levels.\n";
-
-    let _ = writeln!(
-        out,
-        "\n## Chassis identification, pooled zero-shot S2+S3 (Table tab:param_summary)\n"
-    );
-    out += "| Method | Rel. Err.↓ | Log MSE↓ | Consist.↓ |\n|---|---|---|---|\n";
-    for run in runs {
-        let r = &run.1;
-        out += &row(&[
-            label(run),
-            cell(pooled(r, |m| m.param_rel_err), 3),
-            cell(pooled(r, |m| m.param_log_mse), 3),
-            cell(pooled(r, |m| m.param_consistency), 3),
-        ]);
-    }
-    out += &row(&[
-        "paper: DynaDreamer".into(),
-        cell(PAPER_PARAM[0], 3),
-        cell(PAPER_PARAM[1], 3),
-        cell(PAPER_PARAM[2], 3),
-    ]);
-
-    for run in runs {
-        let Some(s1) = run
-            .1
-            .conditions
-            .get("S1")
-            .filter(|m| !m.param_truth.is_empty())
-        else {
-            continue;
-        };
-        let _ = writeln!(
-            out,
-            "\n## Per-parameter identification on S1, {} (Table tab:param_detail)\n",
-            label(run)
-        );
-        out += "| Parameter | θ* (mean ± std) | θ̂ (mean ± std) | Rel. Err. | paper θ* | paper θ̂ | paper Rel. Err. |\n|---|---|---|---|---|---|---|\n";
-        for (name, p) in PAPER_DETAIL {
-            let [tm, ts] = s1.param_truth.get(name).copied().unwrap_or([f64::NAN; 2]);
-            let [pm, ps] = s1
-                .param_predicted
-                .get(name)
-                .copied()
-                .unwrap_or([f64::NAN; 2]);
-            let rel = s1
-                .param_rel_err_per_param
-                .get(name)
-                .copied()
-                .unwrap_or(f64::NAN);
-            let d = if tm.abs() >= 100.0 { 0 } else { 3 };
-            out += &row(&[
-                name.to_string(),
-                format!("{} ± {}", cell(tm, d), cell(ts, d)),
-                format!("{} ± {}", cell(pm, d), cell(ps, d)),
-                cell(rel, 3),
-                format!("{} ± {}", cell(p[0], d), cell(p[1], d)),
-                format!("{} ± {}", cell(p[2], d), cell(p[3], d)),
-                cell(p[4], 3),
-            ]);
-        }
-    }
-    out
 }
 
 #[cfg(test)]
