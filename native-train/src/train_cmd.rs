@@ -388,18 +388,8 @@ impl<'c> OnlineLoop<'c> {
             let planned = (rc.env_steps - step) / rc.train_every + 1 + dc.pretrain_updates
                 - self.pretrain_updates;
             let wm_step = self.world_model_step(planned)?;
-            let cloning = if dc.cloning_weight > 0.0 {
-                demonstration_rows(
-                    &self.wm,
-                    &wm_step,
-                    &self.demo_labels,
-                    &self.replay,
-                    &self.device,
-                )?
-            } else {
-                None
-            };
-            let cloning = cloning
+            let cloning = self
+                .cloning_rows(&wm_step, dc.cloning_weight)?
                 .map(|(features, actions)| {
                     self.agent.clone_step(&Demonstrations {
                         features: &features,
@@ -438,6 +428,21 @@ impl<'c> OnlineLoop<'c> {
             (&mut self.ego, &mut self.pretrained, planned),
             (&self.wm, &self.wm_vars, &mut self.wm_opt),
             (&mut self.rng, &mut self.wm_rng),
+            &self.device,
+        )
+    }
+
+    /// The batch's behaviour-cloning rows (features and the expert's actions), none when the
+    /// cloning term has no weight.
+    fn cloning_rows(&self, wm_step: &WmStep, weight: f64) -> Result<Option<(Tensor, Tensor)>> {
+        if weight <= 0.0 {
+            return Ok(None);
+        }
+        demonstration_rows(
+            &self.wm,
+            wm_step,
+            &self.demo_labels,
+            &self.replay,
             &self.device,
         )
     }
@@ -562,17 +567,7 @@ impl<'c> OnlineLoop<'c> {
         };
         let rollout = self.imagine(&chosen, &wm_step.batch)?;
         let weight = rc.demonstrations.cloning_weight_at(self.updates);
-        let cloned = if weight > 0.0 {
-            demonstration_rows(
-                &self.wm,
-                &wm_step,
-                &self.demo_labels,
-                &self.replay,
-                &self.device,
-            )?
-        } else {
-            None
-        };
+        let cloned = self.cloning_rows(&wm_step, weight)?;
         let demos = cloned.as_ref().map(|(features, actions)| Demonstrations {
             features,
             actions,
