@@ -8,7 +8,7 @@
 #                          [--set KEY=VALUE]...
 #
 # The `cpu` preset (about 3 hours on 2 cores) uses the pretrained identifier
-# results/egodyn/s15/scaled; --smoke is the `smoke` preset with the same recipe at toy sizes
+# results/egodyn/scaled-pool/scaled; --smoke is the `smoke` preset with the same recipe at toy sizes
 # (seconds; CI runs it). Run again with the same --out to resume a killed run from its last
 # checkpoint; a finished run goes straight on to evaluation.
 set -euo pipefail
@@ -55,7 +55,7 @@ else
     out=${out:-runs/agent-$variant-$scenario}
     episodes=${episodes:-100}
     recipe=(--preset cpu
-        --set run.pretrained_egodyn=results/egodyn/s15/scaled
+        --set run.pretrained_egodyn=results/egodyn/scaled-pool/scaled
         --set run.vehicles=\"scaled-pool\")
     cargo build --quiet --release -p dynadreamer-train --bin dynadreamer
     bin=target/release/dynadreamer
