@@ -180,7 +180,7 @@ fn vars_under(params: &Params, prefix: &str) -> Vec<candle_core::Var> {
 }
 
 impl Agent {
-    /// A fresh agent on `inputs` state features (|z| + |h|, plus |ψ| for VD-STORM).
+    /// A fresh agent on `inputs` state features (`WmConfig::actor_inputs`).
     pub fn new(params: Params, config: AgentConfig, inputs: usize) -> Result<Self> {
         let agent = Self::build(params, config, inputs)?;
         // The slow copy starts as the critic.
