@@ -172,7 +172,8 @@ impl TrainConfig {
             && (dc.pretrain_updates > 0 || dc.cloning_weight > 0.0 || dc.cloning_final_weight > 0.0)
         {
             bail!(
-            "run.demonstrations: pretrain_updates {} and cloning_weight {} need demonstrations              (run.demonstrations.steps is 0)",
+            "run.demonstrations: pretrain_updates {} and cloning_weight {} need demonstrations \
+                 (run.demonstrations.steps is 0)",
             dc.pretrain_updates,
             dc.cloning_weight
         );
