@@ -19,6 +19,7 @@ pub mod kernels;
 pub mod metrics;
 pub mod nn;
 pub mod optim;
+pub mod presets;
 pub mod quant;
 pub mod replay;
 pub mod sim;

@@ -3,7 +3,7 @@
 //! overrides of any config ([`with_overrides`]), and the world model's presets ([`preset`]).
 
 use anyhow::{bail, Context, Result};
-use dynadreamer_core::agent::{AgentConfig, ImaginationWeights};
+use dynadreamer_core::agent::AgentConfig;
 use dynadreamer_core::egodyn::EgoDynConfig;
 use dynadreamer_core::wm::model::WmConfig;
 use serde::{Deserialize, Serialize};
@@ -117,20 +117,6 @@ pub struct DemonstrationConfig {
 }
 
 impl DemonstrationConfig {
-    /// The `cpu` preset's recipe: 10,000 demonstration steps (about 90 episodes), 2,000
-    /// pretraining updates (about half an hour here), cloning decaying over 2,000 updates.
-    pub fn cpu() -> Self {
-        Self {
-            steps: 10_000,
-            noise: 0.3,
-            pretrain_updates: 2_000,
-            cloning_weight: 1.0,
-            cloning_decay_updates: 2_000,
-            cloning_final_weight: 0.0,
-            relabel: false,
-        }
-    }
-
     /// The behaviour-cloning weight of online update `update` (counted from 0).
     pub fn cloning_weight_at(&self, update: usize) -> f64 {
         let left = match self.cloning_decay_updates {
@@ -208,87 +194,14 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// Preset `name` of `core/presets.toml`, with the `train` command's own overlay.
     pub fn preset(name: &str) -> Result<Self> {
-        let (wm, egodyn, agent) = match name {
-            "paper" => (
-                WmConfig::paper(),
-                EgoDynConfig::paper(),
-                AgentConfig::paper(),
-            ),
-            // The actor-critic settings the perfect-model check drives with
-            // (results/agent/README.md): a 10× learning rate, σ ≤ 0.5, DreamerV3's
-            // continuation-weighted imagination.
-            "cpu" => (
-                WmConfig::cpu(),
-                EgoDynConfig::cpu(),
-                AgentConfig {
-                    learning_rate: 3e-4,
-                    max_std: 0.5,
-                    imagination_weights: ImaginationWeights::Continuation,
-                    ..AgentConfig::cpu()
-                },
-            ),
-            "smoke" => (
-                WmConfig::smoke(),
-                EgoDynConfig::smoke(),
-                AgentConfig::smoke(),
-            ),
-            other => bail!("unknown preset `{other}`; choose paper, cpu or smoke"),
-        };
-        let run = match name {
-            "smoke" => RunConfig {
-                scenario: "urban".into(),
-                // Updates start once a warm-up episode is a sequence (24 steps) long, and the
-                // smoke tests need them before step 128. Urban episodes of random actions last
-                // 9-65 steps; the first 128 steps of seeds 1-5 hold one that long, and seed 0 has
-                // held none since the urban map gained its border junctions (its longest: 22).
-                seed: 1,
-                env_steps: 160,
-                warmup_steps: 96,
-                train_every: 16,
-                replay_capacity: 100_000,
-                imagination_context: 4,
-                imagination_horizon: 4,
-                imagination_repeats: 1,
-                imagination_starts: 0,
-                terminal_windows: 0,
-                log_every: 1,
-                checkpoint_every: 64,
-                pretrained_egodyn: String::new(),
-                vehicles: train_pool(),
-                demonstrations: DemonstrationConfig::default(),
-            },
-            _ => RunConfig {
-                scenario: "urban".into(),
-                seed: 0,
-                // The cpu recipe's 3 hours here: demonstrations, half an hour of pretraining,
-                // 4,500 online updates.
-                env_steps: if name == "paper" { 1_000_000 } else { 28_000 },
-                warmup_steps: 1024,
-                train_every: if name == "paper" { 1 } else { 4 },
-                replay_capacity: 100_000,
-                imagination_context: 8,
-                imagination_horizon: 16,
-                imagination_repeats: 1,
-                imagination_starts: if name == "paper" { 0 } else { 128 },
-                terminal_windows: 0,
-                log_every: 10,
-                checkpoint_every: 2_000,
-                pretrained_egodyn: String::new(),
-                vehicles: train_pool(),
-                demonstrations: if name == "paper" {
-                    DemonstrationConfig::default()
-                } else {
-                    DemonstrationConfig::cpu()
-                },
-            },
-        };
-        Ok(Self {
-            run,
-            wm,
-            egodyn,
-            agent,
-        })
+        let mut table =
+            dynadreamer_core::presets::table(name, Some("train")).map_err(anyhow::Error::msg)?;
+        table.remove("perfect");
+        table
+            .try_into()
+            .with_context(|| format!("core/presets.toml: preset `{name}` for train"))
     }
 
     pub fn to_toml(&self) -> Result<String> {
@@ -344,10 +257,5 @@ where
 }
 
 pub fn preset(name: &str) -> Result<WmConfig> {
-    Ok(match name {
-        "paper" => WmConfig::paper(),
-        "cpu" => WmConfig::cpu(),
-        "smoke" => WmConfig::smoke(),
-        other => anyhow::bail!("unknown preset `{other}`; choose paper, cpu or smoke"),
-    })
+    dynadreamer_core::presets::section(name, "wm").map_err(anyhow::Error::msg)
 }

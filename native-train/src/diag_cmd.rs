@@ -11,7 +11,7 @@ use std::io::Write;
 use std::path::Path;
 use std::time::Instant;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use dynadreamer_core::agent::perfect::{
     drive_episodes, noisy_expert, DriveOutcomes, PerfectModel, PerfectModelConfig, EVAL_SEED,
 };
@@ -34,22 +34,14 @@ pub struct PerfectRunConfig {
 }
 
 impl PerfectRunConfig {
+    /// Preset `name` of `core/presets.toml`: its `perfect` and `agent` sections.
     pub fn preset(name: &str) -> Result<Self> {
-        Ok(match name {
-            "paper" => Self {
-                perfect: PerfectModelConfig::paper(),
-                agent: AgentConfig::paper(),
-            },
-            "cpu" => Self {
-                perfect: PerfectModelConfig::cpu(),
-                agent: AgentConfig::cpu(),
-            },
-            "smoke" => Self {
-                perfect: PerfectModelConfig::smoke(),
-                agent: AgentConfig::smoke(),
-            },
-            other => bail!("unknown preset `{other}`; choose paper, cpu or smoke"),
-        })
+        let table = dynadreamer_core::presets::table(name, None).map_err(anyhow::Error::msg)?;
+        let keep = |key: &str| table.get(key).cloned().map(|v| (key.to_string(), v));
+        let sections: toml::Table = ["perfect", "agent"].into_iter().filter_map(keep).collect();
+        sections
+            .try_into()
+            .with_context(|| format!("core/presets.toml: preset `{name}` for diag perfect-model"))
     }
 }
 

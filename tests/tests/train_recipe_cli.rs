@@ -305,5 +305,6 @@ fn cloning_weight_decays_to_its_final_value() {
         ..c
     };
     assert_eq!(constant.cloning_weight_at(0), 0.2);
-    assert_eq!(DemonstrationConfig::cpu().cloning_weight_at(2_000), 0.0);
+    let cpu = TrainConfig::preset("cpu").unwrap().run.demonstrations;
+    assert_eq!(cpu.cloning_weight_at(2_000), 0.0);
 }

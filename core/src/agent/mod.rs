@@ -64,41 +64,17 @@ pub enum ImaginationWeights {
 impl AgentConfig {
     /// The paper's hyperparameters (Table of hyperparameters; DreamerV3 sizes).
     pub fn paper() -> Self {
-        Self {
-            hidden: 512,
-            layers: 2,
-            gamma: 0.99,
-            lambda: 0.95,
-            entropy: 3e-4,
-            learning_rate: 3e-5,
-            grad_clip: 100.0,
-            slow_rate: 0.02,
-            return_decay: 0.99,
-            min_std: 0.1,
-            max_std: 1.0,
-            bins: 255,
-            actions: 2,
-            imagination_weights: ImaginationWeights::Alive,
-        }
+        crate::presets::builtin("paper", "agent")
     }
 
     /// Narrower MLPs for this machine.
     pub fn cpu() -> Self {
-        Self {
-            hidden: 256,
-            ..Self::paper()
-        }
+        crate::presets::builtin("cpu", "agent")
     }
 
     /// Seconds, for tests.
     pub fn smoke() -> Self {
-        Self {
-            hidden: 32,
-            layers: 1,
-            bins: 31,
-            learning_rate: 1e-3,
-            ..Self::paper()
-        }
+        crate::presets::builtin("smoke", "agent")
     }
 }
 

@@ -69,48 +69,17 @@ pub struct PerfectModelConfig {
 impl PerfectModelConfig {
     /// STORM's imagination batch (1024 starts, H = 16) at one update per env step.
     pub fn paper() -> Self {
-        Self {
-            starts: 1024,
-            train_every: 1,
-            env_steps: 200_000,
-            ..Self::cpu()
-        }
+        crate::presets::builtin("paper", "perfect")
     }
 
     /// Urban without traffic, 256 starts of H = 16 per update, one update per 4 env steps.
     pub fn cpu() -> Self {
-        Self {
-            scenario: Scenario::Urban,
-            traffic_vehicles: 0,
-            seed: 0,
-            env_steps: 40_000,
-            envs: 8,
-            train_every: 4,
-            warmup_steps: 512,
-            starts: 256,
-            horizon: 16,
-            replay_capacity: 100_000,
-            eval_episodes: 20,
-            eval_every: 500,
-            final_eval_episodes: 100,
-        }
+        crate::presets::builtin("cpu", "perfect")
     }
 
     /// Seconds, for tests.
     pub fn smoke() -> Self {
-        Self {
-            env_steps: 6_000,
-            envs: 4,
-            train_every: 4,
-            warmup_steps: 128,
-            starts: 64,
-            horizon: 8,
-            replay_capacity: 10_000,
-            eval_episodes: 8,
-            eval_every: 1_000_000,
-            final_eval_episodes: 8,
-            ..Self::cpu()
-        }
+        crate::presets::builtin("smoke", "perfect")
     }
 
     fn env_config(&self) -> EnvConfig {

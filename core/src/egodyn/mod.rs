@@ -175,35 +175,7 @@ pub enum RolloutContext {
 impl EgoDynConfig {
     /// The paper's sizes (K = 16, |ψ| = 32, GRU 128, K_pred = 5).
     pub fn paper() -> Self {
-        Self {
-            variant: Variant::Full,
-            window: 16,
-            context: 32,
-            gru_hidden: 128,
-            head_hidden: 128,
-            tire_hidden: 32,
-            k_pred: 5,
-            substeps: 10,
-            a_max: 3.0,
-            // Table tab:training_hyper: α_aux / α_param = 1.0 / 0.1.
-            alpha_aux: 1.0,
-            alpha_param: 0.1,
-            learning_rate: 1e-3,
-            batch: 256,
-            updates: 6000,
-            grad_clip: 10.0,
-            seed: 0,
-            action_history: 0,
-            residual_velocities_only: false,
-            iz_from_dynamic_index: false,
-            residual_reads_context_age: false,
-            aux_rollout_context: RolloutContext::Fixed,
-            actuator_lags: false,
-            actuator_gains: false,
-            alpha_consistency: 0.0,
-            imagination_updates: 0,
-            imagination_learning_rate: default_imagination_learning_rate(),
-        }
+        crate::presets::builtin("paper", "egodyn")
     }
 
     /// The paper's sizes with an update budget that trains in under 30 minutes here, and the
@@ -214,45 +186,16 @@ impl EgoDynConfig {
     /// after 1000 updates of its own, with α_cons = 1 in them (the imagination encoder). With
     /// `imagination_updates = 0` that α_cons would weigh L_cons on the shared encoder.
     pub fn cpu() -> Self {
-        Self {
-            updates: 4500,
-            imagination_updates: 1000,
-            alpha_consistency: 1.0,
-            k_pred: 12,
-            alpha_param: 0.3,
-            action_history: 8,
-            residual_velocities_only: true,
-            actuator_lags: true,
-            actuator_gains: true,
-            ..Self::paper()
-        }
+        crate::presets::builtin("cpu", "egodyn")
     }
 
     /// Tiny, for tests: seconds.
     pub fn smoke() -> Self {
-        Self {
-            window: 8,
-            context: 8,
-            gru_hidden: 16,
-            head_hidden: 16,
-            tire_hidden: 8,
-            k_pred: 3,
-            substeps: 5,
-            batch: 32,
-            updates: 60,
-            ..Self::paper()
-        }
+        crate::presets::builtin("smoke", "egodyn")
     }
 
     pub fn preset(name: &str) -> std::result::Result<Self, String> {
-        match name {
-            "paper" => Ok(Self::paper()),
-            "cpu" => Ok(Self::cpu()),
-            "smoke" => Ok(Self::smoke()),
-            other => Err(format!(
-                "unknown preset `{other}`; choose paper, cpu or smoke"
-            )),
-        }
+        crate::presets::section(name, "egodyn")
     }
 
     /// Applies the variant's fixed choices (single-step means K_pred = 1).

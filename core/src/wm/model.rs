@@ -106,70 +106,18 @@ pub struct WmConfig {
 impl WmConfig {
     /// STORM's sizes: 2 layers, width 512, 8 heads, 128 × 128 BEV, batch 16 × 64.
     pub fn paper() -> Self {
-        Self {
-            variant: WmVariant::Dynadreamer,
-            tokenizer: TokenizerConfig {
-                image: 128,
-                channels: 32,
-                groups: 32,
-                classes: 32,
-            },
-            layers: 2,
-            width: 512,
-            heads: 8,
-            seq_len: 64,
-            batch: 16,
-            context: 32,
-            unimix: 0.01,
-            free_bits: 1.0,
-            beta_dyn: 0.5,
-            beta_rep: 0.1,
-            learning_rate: 1e-4,
-            reward_bins: 255,
-            privileged_weight: 0.0,
-            actor_reads_privileged: false,
-            imagined_lane_limit: 0.0,
-        }
+        crate::presets::builtin("paper", "wm")
     }
 
     /// 64 × 64 BEV and a smaller batch: about a second per update on this machine. T = 24 is
     /// the shortest that holds the paper's imagination, K_ctx = 8 real steps then H = 16.
     pub fn cpu() -> Self {
-        Self {
-            tokenizer: TokenizerConfig {
-                image: 64,
-                channels: 32,
-                groups: 32,
-                classes: 32,
-            },
-            width: 256,
-            heads: 4,
-            seq_len: 24,
-            batch: 4,
-            ..Self::paper()
-        }
+        crate::presets::builtin("cpu", "wm")
     }
 
     /// Seconds, for tests.
     pub fn smoke() -> Self {
-        Self {
-            tokenizer: TokenizerConfig {
-                image: 64,
-                channels: 4,
-                groups: 8,
-                classes: 8,
-            },
-            layers: 1,
-            width: 32,
-            heads: 2,
-            // Long enough for the offline evaluation's 8 context steps and 16 imagined ones.
-            seq_len: 24,
-            batch: 2,
-            context: 8,
-            reward_bins: 31,
-            learning_rate: 1e-3,
-            ..Self::paper()
-        }
+        crate::presets::builtin("smoke", "wm")
     }
 
     /// Width of the actor's and critic's input ([`WorldModel::actor_features`]).
