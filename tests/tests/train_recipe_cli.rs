@@ -305,6 +305,15 @@ fn cloning_weight_decays_to_its_final_value() {
         ..c
     };
     assert_eq!(constant.cloning_weight_at(0), 0.2);
-    let cpu = TrainConfig::preset("cpu").unwrap().run.demonstrations;
-    assert_eq!(cpu.cloning_weight_at(2_000), 0.0);
+    // The cpu recipe: the term decays from 1 over 2,000 updates and stays at 0.1, beside the
+    // privileged head and imagination's lane rule at 1.5 m.
+    let cpu = TrainConfig::preset("cpu").unwrap();
+    let dc = &cpu.run.demonstrations;
+    assert_eq!(dc.cloning_weight_at(0), 1.0);
+    assert!((dc.cloning_weight_at(1_000) - 0.55).abs() < 1e-12);
+    assert_eq!(dc.cloning_weight_at(2_000), 0.1);
+    assert_eq!((cpu.wm.privileged_weight, cpu.wm.imagined_lane_limit), (10.0, 0.6));
+    assert_eq!(cpu.agent.learning_rate, 3e-4);
+    // The module presets themselves stay without the recipe's switches.
+    assert_eq!(dynadreamer_core::wm::model::WmConfig::cpu().privileged_weight, 0.0);
 }
