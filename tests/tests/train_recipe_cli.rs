@@ -2,15 +2,32 @@
 //! MoDem's demonstrations and pretraining, the privileged head, DAgger's relabelling and the
 //! cloning weight's schedule.
 
+use std::path::PathBuf;
+
 use dynadreamer_train::config::TrainConfig;
 use dynadreamer_train::train_cmd::train;
+
+/// The smoke preset with `sets` applied (`--set` syntax).
+fn smoke_with(sets: &[&str]) -> TrainConfig {
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    TrainConfig::preset("smoke")
+        .unwrap()
+        .with_overrides(&sets)
+        .unwrap()
+}
+
+/// An empty folder under the system's temp dir, unique to this test process.
+fn fresh_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
 
 /// `run.imagination_starts` tops the batch's own windows up with windows of cached posterior
 /// samples from the whole replay, and DreamerV3's continuation weights train on them.
 #[test]
 fn extra_imagination_starts_come_from_across_the_replay() {
-    let dir = std::env::temp_dir().join(format!("dd-starts-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = fresh_dir("dd-starts");
     let base = TrainConfig::preset("smoke").unwrap();
     let config = base
         .with_overrides(&[
@@ -64,19 +81,15 @@ fn extra_imagination_starts_come_from_across_the_replay() {
 /// of its demonstrations resumes into the very same pretraining.
 #[test]
 fn demonstrations_seed_the_replay_pretrain_and_clone() {
-    let root = std::env::temp_dir().join(format!("dd-demos-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    let config = TrainConfig::preset("smoke")
-        .unwrap()
-        .with_overrides(&[
-            "run.env_steps=700".into(),
-            "run.demonstrations.steps=100".into(),
-            "run.demonstrations.noise=0.2".into(),
-            "run.demonstrations.pretrain_updates=40".into(),
-            "run.demonstrations.cloning_weight=1.0".into(),
-            "run.demonstrations.cloning_decay_updates=4".into(),
-        ])
-        .unwrap();
+    let root = fresh_dir("dd-demos");
+    let config = smoke_with(&[
+        "run.env_steps=700",
+        "run.demonstrations.steps=100",
+        "run.demonstrations.noise=0.2",
+        "run.demonstrations.pretrain_updates=40",
+        "run.demonstrations.cloning_weight=1.0",
+        "run.demonstrations.cloning_decay_updates=4",
+    ]);
     let lines = |dir: &std::path::Path| -> Vec<serde_json::Value> {
         std::fs::read_to_string(dir.join("metrics.jsonl"))
             .unwrap()
@@ -153,10 +166,7 @@ fn demonstrations_seed_the_replay_pretrain_and_clone() {
     assert_eq!(pretrain_of(&lines(&resumed)), pretrain_of(&log));
 
     // Pretraining or cloning without demonstrations is a named error.
-    let bad = TrainConfig::preset("smoke")
-        .unwrap()
-        .with_overrides(&["run.demonstrations.pretrain_updates=5".into()])
-        .unwrap();
+    let bad = smoke_with(&["run.demonstrations.pretrain_updates=5"]);
     let err = format!(
         "{:#}",
         train(&bad, &root.join("bad"), false, |_, _| {}).unwrap_err()
@@ -169,19 +179,15 @@ fn demonstrations_seed_the_replay_pretrain_and_clone() {
 /// [z_t, h_{t−1}]: the term is logged by name and falls over the pretraining updates.
 #[test]
 fn privileged_targets_train_the_world_model_from_the_replay() {
-    let root = std::env::temp_dir().join(format!("dd-privileged-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    let config = TrainConfig::preset("smoke")
-        .unwrap()
-        .with_overrides(&[
-            // Pretraining waits for the end of the first (the expert's) episode.
-            "run.env_steps=400".into(),
-            "run.demonstrations.steps=100".into(),
-            "run.demonstrations.pretrain_updates=40".into(),
-            "run.demonstrations.cloning_weight=1.0".into(),
-            "wm.privileged_weight=1.0".into(),
-        ])
-        .unwrap();
+    let root = fresh_dir("dd-privileged");
+    let config = smoke_with(&[
+        // Pretraining waits for the end of the first (the expert's) episode.
+        "run.env_steps=400",
+        "run.demonstrations.steps=100",
+        "run.demonstrations.pretrain_updates=40",
+        "run.demonstrations.cloning_weight=1.0",
+        "wm.privileged_weight=1.0",
+    ]);
     train(&config, &root, false, |_, _| {}).unwrap();
     let privileged: Vec<f64> = std::fs::read_to_string(root.join("metrics.jsonl"))
         .unwrap()
@@ -215,8 +221,7 @@ fn privileged_targets_train_the_world_model_from_the_replay() {
 /// switch it on (its labels would not line up with the replay).
 #[test]
 fn relabelling_labels_every_step_the_agent_drives() {
-    let root = std::env::temp_dir().join(format!("dd-relabel-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = fresh_dir("dd-relabel");
     let sets = |relabel: bool| -> Vec<String> {
         vec![
             "run.env_steps=600".into(),
@@ -312,8 +317,14 @@ fn cloning_weight_decays_to_its_final_value() {
     assert_eq!(dc.cloning_weight_at(0), 1.0);
     assert!((dc.cloning_weight_at(1_000) - 0.55).abs() < 1e-12);
     assert_eq!(dc.cloning_weight_at(2_000), 0.1);
-    assert_eq!((cpu.wm.privileged_weight, cpu.wm.imagined_lane_limit), (10.0, 0.6));
+    assert_eq!(
+        (cpu.wm.privileged_weight, cpu.wm.imagined_lane_limit),
+        (10.0, 0.6)
+    );
     assert_eq!(cpu.agent.learning_rate, 3e-4);
     // The module presets themselves stay without the recipe's switches.
-    assert_eq!(dynadreamer_core::wm::model::WmConfig::cpu().privileged_weight, 0.0);
+    assert_eq!(
+        dynadreamer_core::wm::model::WmConfig::cpu().privileged_weight,
+        0.0
+    );
 }
