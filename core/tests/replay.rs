@@ -92,7 +92,8 @@ fn replay_trim_drops_the_oldest_episodes_and_keeps_the_index() {
 #[test]
 fn privileged_rows_stay_aligned_with_the_steps_through_trim_append_and_files() {
     let theta = VehicleInstance::nominal(&fleet::vehicle("Model3").unwrap()).theta();
-    // Episodes of 3, 4 and 5 states; row k of the privileged state is [k, k + 0.5, 0, …].
+    // Episodes of 3, 4 and 5 states; row k of the privileged state is [k, k + 0.5, 0, …] and
+    // its clearance k / 1000.
     let record = |data: &mut Dataset, labelled: bool, offset: usize| {
         let mut k = offset;
         for len in [3usize, 4, 5] {
@@ -100,6 +101,7 @@ fn privileged_rows_stay_aligned_with_the_steps_through_trim_append_and_files() {
                 data.record_step([k as f32; 6], [0.1, 0.2], 1.0, &[]);
                 if labelled {
                     data.record_privileged(std::array::from_fn(|j| k as f32 + 0.5 * j as f32));
+                    data.record_clearance(k as f32 / 1000.0);
                 }
                 k += 1;
             }
@@ -113,6 +115,7 @@ fn privileged_rows_stay_aligned_with_the_steps_through_trim_append_and_files() {
             );
             if labelled {
                 data.record_privileged(std::array::from_fn(|j| k as f32 + 0.5 * j as f32));
+                data.record_clearance(k as f32 / 1000.0);
             }
             k += 1;
         }
@@ -127,21 +130,26 @@ fn privileged_rows_stay_aligned_with_the_steps_through_trim_append_and_files() {
     assert_eq!(data.states[0][0], 3.0);
     assert_eq!(data.privileged[0][0], 3.0);
     assert_eq!(data.privileged[8][1], 11.5);
+    assert!(data.has_clearance());
+    assert_eq!((data.clearance[0], data.clearance[8]), (0.003, 0.011));
     let mut more = Dataset::with_frames(0);
     record(&mut more, true, 100);
     data.append(more);
     assert!(data.has_privileged());
     assert_eq!(data.privileged[9][0], 100.0);
+    assert_eq!(data.clearance[9], 0.1);
     let back = Dataset::from_safetensors(&data.to_safetensors().unwrap()).unwrap();
     assert_eq!(back.privileged, data.privileged);
-    assert!(back.has_privileged());
+    assert_eq!(back.clearance, data.clearance);
+    assert!(back.has_privileged() && back.has_clearance());
     // A replay begun without the rows (an older checkpoint) stays without, never misaligned.
     let mut old = Dataset::with_frames(0);
     record(&mut old, false, 0);
     record(&mut old, true, 50);
     assert!(old.privileged.is_empty() && !old.has_privileged());
+    assert!(old.clearance.is_empty() && !old.has_clearance());
     let old_back = Dataset::from_safetensors(&old.to_safetensors().unwrap()).unwrap();
-    assert!(old_back.privileged.is_empty());
+    assert!(old_back.privileged.is_empty() && old_back.clearance.is_empty());
     let mut labelled = Dataset::with_frames(0);
     record(&mut labelled, true, 200);
     old.append(labelled);
@@ -158,4 +166,13 @@ fn privileged_rows_stay_aligned_with_the_steps_through_trim_append_and_files() {
         .unwrap()
         .to_string();
     assert!(err.contains("`privileged`"), "{err}");
+    let mut tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
+    let short = tensors["clearance"].narrow(0, 0, 5).unwrap();
+    tensors.insert("clearance".into(), short);
+    let broken = safetensors::serialize(tensors.iter(), meta.metadata().clone()).unwrap();
+    let err = Dataset::from_safetensors(&broken)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("`clearance`"), "{err}");
 }

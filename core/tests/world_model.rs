@@ -567,28 +567,22 @@ fn privileged_head_learns_its_targets_and_leaves_the_rest_of_the_model_as_it_was
     );
 }
 
-/// With `imagined_lane_limit`, each imagined step's continuation is the head's ĉ times the
-/// simulator's lane rule on the privileged head's reading of the state the action leads into,
-/// [z_{t+1}, h_t]; every latent, reward and hidden state is drawn as without it.
-#[test]
-fn imagined_lane_limit_multiplies_the_continuation_by_the_lane_rule_on_the_next_state() {
-    use dynadreamer_core::wm::model::{ContextInput, WarmUp, WmConfig, WmVariant, WorldModel};
-    let plain = WmConfig {
-        variant: WmVariant::Storm,
-        privileged_weight: 1.0,
-        ..WmConfig::smoke()
-    };
-    let limit = 0.8;
-    let ruled = WmConfig {
-        imagined_lane_limit: limit,
-        ..plain.clone()
-    };
-    // One store: both models hold the same weights.
+/// Imagines the same rollout with a model of config `plain` and one of config `ruled` (one
+/// store, so the same weights) and checks that each imagined step's continuation under `ruled`
+/// is the plain ĉ where `keep` holds for the privileged head's reading of the state the action
+/// leads into, [z_{t+1}, h_t], and 0 elsewhere; every latent, reward and hidden state is drawn
+/// as without the rules. Both outcomes must occur.
+fn check_imagined_rule(
+    plain: dynadreamer_core::wm::model::WmConfig,
+    ruled: dynadreamer_core::wm::model::WmConfig,
+    keep: impl Fn(&[f32]) -> bool,
+) {
+    use dynadreamer_core::wm::model::{ContextInput, WarmUp, WorldModel};
     let params = Params::seeded(11, &Device::Cpu);
     let free = WorldModel::new(&params, plain.clone()).unwrap();
-    let lane = WorldModel::new(&params, ruled).unwrap();
-    // An untrained head's last layer starts at zero (every reading 0, inside the lane): random
-    // weights spread its readings across the limit.
+    let ruled_model = WorldModel::new(&params, ruled).unwrap();
+    // An untrained head's last layer starts at zero (every reading 0): random weights spread
+    // its readings across the limits.
     let last = &params.vars()["privileged_head.l1.weight"];
     last.set(&randn(last.dims(), 51).affine(2.0, 0.0).unwrap())
         .unwrap();
@@ -609,9 +603,9 @@ fn imagined_lane_limit_multiplies_the_continuation_by_the_lane_rule_on_the_next_
         )
         .unwrap()
     };
-    let (a, c) = (run(&free), run(&lane));
+    let (a, c) = (run(&free), run(&ruled_model));
     let rows = |x: &Tensor| x.to_vec1::<f32>().unwrap();
-    let (mut inside_count, mut outside_count) = (0, 0);
+    let (mut kept, mut ended) = (0, 0);
     for t in 0..horizon {
         assert_eq!(
             a.latents[t].to_vec2::<f32>().unwrap(),
@@ -629,43 +623,116 @@ fn imagined_lane_limit_multiplies_the_continuation_by_the_lane_rule_on_the_next_
             .unwrap()
             .to_vec2::<f32>()
             .unwrap();
+        assert_eq!(read[0].len(), plain.privileged_outputs());
         let (plain_c, ruled_c) = (rows(&a.continues[t]), rows(&c.continues[t]));
         for i in 0..b {
-            let inside = read[i][0].abs() <= limit as f32;
-            inside_count += usize::from(inside);
-            outside_count += usize::from(!inside);
+            let inside = keep(&read[i]);
+            kept += usize::from(inside);
+            ended += usize::from(!inside);
             let expected = if inside { plain_c[i] } else { 0.0 };
             assert_eq!(ruled_c[i], expected, "step {t}, sample {i}");
         }
     }
     assert!(
-        inside_count > 0 && outside_count > 0,
-        "the check needs readings on both sides of the limit: {inside_count} inside, {outside_count} outside"
+        kept > 0 && ended > 0,
+        "the check needs readings on both sides of the limits: {kept} kept, {ended} ended"
     );
+}
+
+/// The refusal `WorldModel::new` gives `config`, which must name each of `names`.
+fn refusal_names(config: dynadreamer_core::wm::model::WmConfig, names: &[&str]) {
+    let err =
+        dynadreamer_core::wm::model::WorldModel::new(&Params::seeded(1, &Device::Cpu), config)
+            .err()
+            .expect("refused")
+            .to_string();
+    for name in names {
+        assert!(err.contains(name), "`{name}` missing from: {err}");
+    }
+}
+
+/// With `imagined_lane_limit`, each imagined step's continuation is the head's ĉ times the
+/// simulator's lane rule on the privileged head's reading of the state the action leads into.
+#[test]
+fn imagined_lane_limit_multiplies_the_continuation_by_the_lane_rule_on_the_next_state() {
+    use dynadreamer_core::wm::model::{WmConfig, WmVariant};
+    let plain = WmConfig {
+        variant: WmVariant::Storm,
+        privileged_weight: 1.0,
+        ..WmConfig::smoke()
+    };
+    let limit = 0.8;
+    let ruled = WmConfig {
+        imagined_lane_limit: limit,
+        ..plain.clone()
+    };
+    check_imagined_rule(plain.clone(), ruled, |read| read[0].abs() <= limit as f32);
     // The rule reads the head: without one it is refused, naming both settings.
-    let err = WorldModel::new(
-        &Params::seeded(1, &Device::Cpu),
+    refusal_names(
         WmConfig {
             imagined_lane_limit: 1.0,
             ..WmConfig::smoke()
         },
-    )
-    .err()
-    .expect("no head")
-    .to_string();
-    assert!(
-        err.contains("imagined_lane_limit") && err.contains("privileged_weight"),
-        "{err}"
+        &["imagined_lane_limit", "privileged_weight"],
     );
-    let err = WorldModel::new(
-        &Params::seeded(1, &Device::Cpu),
+    refusal_names(
         WmConfig {
             imagined_lane_limit: f64::NAN,
-            ..plain.clone()
+            ..plain
         },
-    )
-    .err()
-    .expect("not a number")
-    .to_string();
-    assert!(err.contains("imagined_lane_limit"), "{err}");
+        &["imagined_lane_limit"],
+    );
+}
+
+/// With `imagined_clearance_limit`, the continuation is also 0 where the head reads the
+/// clearance ahead (its ninth output, in units of `CLEARANCE_RANGE`) under the limit in metres;
+/// with both rules a state must pass both.
+#[test]
+fn imagined_clearance_limit_ends_imagination_where_the_head_reads_traffic_too_close() {
+    use dynadreamer_core::sim::clearance::CLEARANCE_RANGE;
+    use dynadreamer_core::wm::model::{WmConfig, WmVariant};
+    let plain = WmConfig {
+        variant: WmVariant::Storm,
+        privileged_weight: 1.0,
+        privileged_clearance: true,
+        ..WmConfig::smoke()
+    };
+    let (lane, metres) = (0.8, 3.0);
+    let clear = move |read: &[f32]| read[8] * CLEARANCE_RANGE as f32 >= metres as f32;
+    let collision_rule = WmConfig {
+        imagined_clearance_limit: metres,
+        ..plain.clone()
+    };
+    check_imagined_rule(plain.clone(), collision_rule.clone(), clear);
+    let both = WmConfig {
+        imagined_lane_limit: lane,
+        ..collision_rule
+    };
+    check_imagined_rule(plain.clone(), both, move |read| {
+        read[0].abs() <= lane as f32 && clear(read)
+    });
+    refusal_names(
+        WmConfig {
+            imagined_clearance_limit: metres,
+            privileged_weight: 1.0,
+            ..WmConfig::smoke()
+        },
+        &["imagined_clearance_limit", "privileged_clearance"],
+    );
+    refusal_names(
+        WmConfig {
+            privileged_clearance: true,
+            ..WmConfig::smoke()
+        },
+        &["privileged_clearance", "privileged_weight"],
+    );
+    for out_of_range in [-1.0, CLEARANCE_RANGE, f64::NAN] {
+        refusal_names(
+            WmConfig {
+                imagined_clearance_limit: out_of_range,
+                ..plain.clone()
+            },
+            &["imagined_clearance_limit"],
+        );
+    }
 }

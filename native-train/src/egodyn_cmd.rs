@@ -179,6 +179,7 @@ pub fn collect_with_agent(
                     action,
                     frame: &[],
                     privileged: None,
+                    clearance: None,
                 };
                 state = data.record_transition(from, &step, &info, env.config.scenario.name());
                 if step.info.end.is_some() {

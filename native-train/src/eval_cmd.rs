@@ -12,6 +12,7 @@ use anyhow::{bail, Result};
 use candle_core::Device;
 use dynadreamer_core::metrics;
 use dynadreamer_core::replay::{Dataset, Recorded};
+use dynadreamer_core::sim::clearance::env_collision_side;
 use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario, VehicleChoice};
 use dynadreamer_core::sim::task::EndEvent;
 use rand::SeedableRng;
@@ -78,6 +79,7 @@ fn unmeasured(episodes: usize) -> ConditionMetrics {
         param_rel_err: nan,
         param_log_mse: nan,
         param_consistency: nan,
+        collision_speed: nan,
         ..Default::default()
     }
 }
@@ -125,6 +127,7 @@ fn drive_condition(
         data: Dataset::with_frames(image),
         ..Default::default()
     };
+    let mut collision_speeds = Vec::new();
     for episode in 0..episodes {
         let (mut obs, info) = env.reset(seed + episode as u64, &options)?;
         let mut driver = Driver::new(c.wm.width, &Device::Cpu)?;
@@ -175,6 +178,7 @@ fn drive_condition(
                 action,
                 frame: &obs.bev,
                 privileged: None,
+                clearance: None,
             };
             state = (d.data).record_transition(from, &step, &info, scenario.name());
             obs = step.obs;
@@ -182,20 +186,37 @@ fn drive_condition(
                 let share = 1.0 / episodes as f64;
                 match end {
                     EndEvent::Arrival => m.success += share,
-                    EndEvent::Collision => m.collision += share,
+                    EndEvent::Collision => {
+                        m.collision += share;
+                        if let Some(side) = env_collision_side(&env) {
+                            let side = format!("{side:?}").to_lowercase();
+                            *m.collision_sides.entry(side).or_default() += share;
+                        }
+                        collision_speeds.push(step.info.speed);
+                    }
                     EndEvent::OutOfLane => m.out_of_lane += share,
                     EndEvent::Timeout => m.timeout += share,
                 }
                 m.reward += total * share;
+                let side = match end {
+                    EndEvent::Collision => env_collision_side(&env)
+                        .map(|side| format!(" {side:?}").to_lowercase())
+                        .unwrap_or_default(),
+                    _ => String::new(),
+                };
                 eprintln!(
-                    "eval {condition}: episode {}/{episodes} {} ({:.1} reward)",
+                    "eval {condition}: episode {}/{episodes} {}{side} at {:.1} m/s ({:.1} reward)",
                     episode + 1,
                     format!("{end:?}").to_lowercase(),
+                    step.info.speed,
                     total
                 );
                 break;
             }
         }
+    }
+    if !collision_speeds.is_empty() {
+        m.collision_speed = metrics::mean(&collision_speeds);
     }
     Ok(d)
 }

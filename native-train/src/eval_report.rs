@@ -84,6 +84,13 @@ pub struct ConditionMetrics {
     /// Ego-state MAE at H5 per component, in SI units.
     #[serde(default)]
     pub state_mae_h5_per_component: BTreeMap<String, f64>,
+    /// The collision rate split by where the other vehicle was (`sim::clearance::CollisionSide`:
+    /// front, side, rear); the three add up to `collision`.
+    #[serde(default)]
+    pub collision_sides: BTreeMap<String, f64>,
+    /// The ego's mean speed (m/s) at its collisions.
+    #[serde(default = "unmeasured", deserialize_with = "nullable")]
+    pub collision_speed: f64,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]

@@ -20,6 +20,7 @@ use dynadreamer_core::egodyn::EgoDynamics;
 use dynadreamer_core::nn::Params;
 use dynadreamer_core::optim::{Adam, AdamState};
 use dynadreamer_core::replay::{Dataset, Recorded};
+use dynadreamer_core::sim::clearance::clearance_feature;
 use dynadreamer_core::sim::env::{
     DrivingEnv, EnvConfig, Info, Observation, ResetOptions, Scenario, VehicleChoice,
 };
@@ -356,12 +357,14 @@ impl<'c> OnlineLoop<'c> {
         let t_env = Instant::now();
         let action = self.choose_action()?;
         let here = privileged_features(&self.env).context("the episode has not been reset")?;
+        let clearance = clearance_feature(&self.env);
         let result = self.env.step([action[0] as f64, action[1] as f64])?;
         let from = Recorded {
             state: self.state,
             action,
             frame: &self.obs.bev,
             privileged: Some(here),
+            clearance,
         };
         let info = self
             .info
@@ -502,6 +505,9 @@ impl<'c> OnlineLoop<'c> {
         self.replay.record_privileged(
             privileged_features(&self.env).context("the episode has not been reset")?,
         );
+        if let Some(clearance) = clearance_feature(&self.env) {
+            self.replay.record_clearance(clearance);
+        }
         if self.demo_episode || rc.demonstrations.relabel {
             // The terminal step's action is padding, never cloned.
             self.demo_labels.push([0.0; 2]);

@@ -150,6 +150,7 @@ fn collect_episode(
             action: action.map(|x| x as f32),
             frame: &frame,
             privileged: None,
+            clearance: None,
         };
         state = data.record_transition(from, &step, &info, env.config.scenario.name());
         if step.info.end.is_some() {

@@ -44,6 +44,10 @@ pub struct Dataset {
     /// world model's auxiliary targets; empty when the recorder did not log it. Either empty or
     /// one row per step ([`Dataset::has_privileged`]).
     pub privileged: Vec<[f32; FEATURES]>,
+    /// The ego's clearance to traffic at each step ([`clearance_feature`](crate::sim::clearance),
+    /// in units of its range), the privileged head's optional extra target; either empty or one
+    /// per step, as `privileged` ([`Dataset::has_clearance`]).
+    pub clearance: Vec<f32>,
     pub episodes: Vec<EpisodeInfo>,
     episode_of: Vec<u32>,
     /// Bumped whenever the set of closed episodes changes (a sampler's cue to re-index).
@@ -58,6 +62,8 @@ pub struct Recorded<'a> {
     pub action: [f32; ACTION_DIM],
     pub frame: &'a [u8],
     pub privileged: Option<[f32; FEATURES]>,
+    /// The clearance to traffic there, for a replay that logs it.
+    pub clearance: Option<f32>,
 }
 
 fn data_error(message: String) -> candle_core::Error {
@@ -99,6 +105,19 @@ impl Dataset {
         if self.privileged.len() + 1 == self.states.len() {
             self.privileged.push(features);
         }
+    }
+
+    /// Appends the clearance of the step just recorded, on the same terms as
+    /// [`Dataset::record_privileged`].
+    pub fn record_clearance(&mut self, clearance: f32) {
+        if self.clearance.len() + 1 == self.states.len() {
+            self.clearance.push(clearance);
+        }
+    }
+
+    /// Every step has its clearance.
+    pub fn has_clearance(&self) -> bool {
+        !self.states.is_empty() && self.clearance.len() == self.states.len()
     }
 
     /// Every step has its privileged state.
@@ -149,6 +168,9 @@ impl Dataset {
         if let Some(row) = from.privileged {
             self.record_privileged(row);
         }
+        if let Some(clearance) = from.clearance {
+            self.record_clearance(clearance);
+        }
         let next = step.info.ego.to_array().map(|x| x as f32);
         if let Some(end) = step.info.end {
             let (theta, vehicle) = (&episode.theta, &episode.vehicle);
@@ -175,6 +197,7 @@ impl Dataset {
         self.valid.drain(..drop_steps);
         self.privileged
             .drain(..drop_steps.min(self.privileged.len()));
+        self.clearance.drain(..drop_steps.min(self.clearance.len()));
         if self.frame_size > 0 {
             let frame = self.frame_size * self.frame_size * 3;
             self.frames.drain(..drop_steps * frame);
@@ -200,6 +223,9 @@ impl Dataset {
         // Rows only where both sides have one per step: never rows out of step.
         if self.privileged.len() == offset {
             self.privileged.extend(other.privileged);
+        }
+        if self.clearance.len() == offset {
+            self.clearance.extend(other.clearance);
         }
         self.frames.extend(other.frames);
         self.episode_of
@@ -241,7 +267,8 @@ impl Dataset {
 
     /// As safetensors bytes: tensors `state` (N, 6), `action` (N, 2), `reward` (N), `valid` (N),
     /// `episode` (E, 2) = (start, len), `theta` (E, 7), `terminated` (E), and `bev` (N, S, S, 3)
-    /// u8 when frames were recorded, `privileged` (N, 8) when every step has it; vehicles and
+    /// u8 when frames were recorded, `privileged` (N, 8) and `clearance` (N) when every step has
+    /// them; vehicles and
     /// scenarios as metadata.
     /// Only closed episodes are written: an episode still being recorded is left out.
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
@@ -293,6 +320,10 @@ impl Dataset {
             let rows = self.privileged[..n].concat();
             tensors.push(("privileged", Tensor::from_vec(rows, (n, FEATURES), &cpu)?));
         }
+        if self.clearance.len() >= n && n > 0 {
+            let column = self.clearance[..n].to_vec();
+            tensors.push(("clearance", Tensor::from_vec(column, n, &cpu)?));
+        }
         safetensors::serialize(tensors.iter().map(|(k, t)| (*k, t)), Some(metadata))
             .map_err(|e| data_error(e.to_string()))
     }
@@ -340,6 +371,19 @@ impl Dataset {
                     .iter()
                     .map(|r| std::array::from_fn(|k| r[k]))
                     .collect()
+            }
+            None => Vec::new(),
+        };
+        let clearance = match tensors.get("clearance") {
+            Some(c) => {
+                if c.dims() != [state.len()] {
+                    return Err(data_error(format!(
+                        "`clearance` has shape {:?}, expected ({})",
+                        c.dims(),
+                        state.len()
+                    )));
+                }
+                c.to_dtype(DType::F32)?.to_vec1::<f32>()?
             }
             None => Vec::new(),
         };
@@ -413,6 +457,7 @@ impl Dataset {
             frame_size,
             frames,
             privileged,
+            clearance,
             episodes,
             episode_of: Vec::new(),
             revision: episodes_len as u64,

@@ -6,7 +6,6 @@ use rand_chacha::ChaCha8Rng;
 
 use super::{Dataset, EpisodeInfo};
 use crate::egodyn::EgoDynamics;
-use crate::sim::privileged::FEATURES;
 use crate::wm::model::{WmBatch, WmConfig};
 
 fn sampler_error(message: String) -> candle_core::Error {
@@ -117,16 +116,25 @@ impl<'a> SequenceSampler<'a> {
             }
         }
         // Only a model with a privileged head reads the targets.
-        let privileged = if config.privileged_weight > 0.0 && d.has_privileged() {
-            let mut rows = Vec::with_capacity(b * t * FEATURES);
+        // With `privileged_clearance` the clearance follows the features in each row.
+        let clearance = config.privileged_clearance;
+        let privileged = if config.privileged_weight > 0.0
+            && d.has_privileged()
+            && (!clearance || d.has_clearance())
+        {
+            let width = config.privileged_outputs();
+            let mut rows = Vec::with_capacity(b * t * width);
             for &start in starts {
                 let ep = d.episode(start);
                 let last = ep.start + ep.len - 1;
                 for i in start..start + t {
                     rows.extend_from_slice(&d.privileged[i.min(last)]);
+                    if clearance {
+                        rows.push(d.clearance[i.min(last)]);
+                    }
                 }
             }
-            Some(Tensor::from_vec(rows, (b, t, FEATURES), device)?)
+            Some(Tensor::from_vec(rows, (b, t, width), device)?)
         } else {
             None
         };

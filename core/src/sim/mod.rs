@@ -2,6 +2,7 @@
 
 pub mod bev;
 pub mod chassis;
+pub mod clearance;
 pub mod env;
 pub mod expert;
 pub mod fingerprint;

@@ -10,7 +10,7 @@
 //! the representation the actor reads must hold where the lane is. Only training reads the
 //! targets; acting and imagining see the BEV and ψ as before.
 
-use candle_core::{DType, Result, Tensor, D};
+use candle_core::{DType, Device, Result, Tensor, D};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -20,6 +20,7 @@ use super::dist::{
 use super::tokenizer::{Tokenizer, TokenizerConfig};
 use super::transformer::{BlockKind, KvCache, Transformer, TransformerConfig};
 use crate::nn::{layer_norm, silu_with, Activation, Kernels, Linear, Mlp, Params};
+use crate::sim::clearance::{CLEARANCE_PRECISION, CLEARANCE_RANGE};
 use crate::sim::privileged::{FEATURES, PRECISION};
 
 /// Global-norm clip of world-model gradients (STORM and DreamerV3 use 1000 on their losses).
@@ -101,9 +102,26 @@ pub struct WmConfig {
     /// (ĉ ≈ 0.95-0.996 at them). 0: off. Needs `privileged_weight` > 0.
     #[serde(default)]
     pub imagined_lane_limit: f64,
+    /// The privileged head also regresses the ego's clearance to traffic ahead
+    /// (`sim::clearance`, in units of its 15 m range) as a ninth output; the replay logs it.
+    /// Needs `privileged_weight` > 0.
+    #[serde(default)]
+    pub privileged_clearance: bool,
+    /// Imagination applies a collision rule to the head's reading of each imagined state, as
+    /// the lane rule does: ĉ_t is multiplied by 1[ĉl(z_{t+1}, h_t) ≥ this] with ĉl the
+    /// clearance in metres (DEVIATIONS.md #21). The continuation head alone misses collisions.
+    /// 0: off. Needs `privileged_clearance`.
+    #[serde(default)]
+    pub imagined_clearance_limit: f64,
 }
 
 impl WmConfig {
+    /// Width of the privileged head's reading: the `sim::privileged` features, then the
+    /// clearance with `privileged_clearance`.
+    pub fn privileged_outputs(&self) -> usize {
+        FEATURES + usize::from(self.privileged_clearance)
+    }
+
     /// STORM's sizes: 2 layers, width 512, 8 heads, 128 × 128 BEV, batch 16 × 64.
     pub fn paper() -> Self {
         crate::presets::builtin("paper", "wm")
@@ -125,7 +143,7 @@ impl WmConfig {
         self.tokenizer.latent()
             + self.width
             + if self.actor_reads_privileged {
-                FEATURES
+                self.privileged_outputs()
             } else {
                 0
             }
@@ -251,6 +269,22 @@ impl WorldModel {
                 "world model: wm.imagined_lane_limit reads the privileged head (wm.privileged_weight > 0)".into(),
             ));
         }
+        let clearance_limit = config.imagined_clearance_limit;
+        if !(0.0..CLEARANCE_RANGE).contains(&clearance_limit) {
+            return Err(candle_core::Error::Msg(format!(
+                "world model: wm.imagined_clearance_limit {clearance_limit} must be in [0, {CLEARANCE_RANGE}) m"
+            )));
+        }
+        if clearance_limit > 0.0 && !config.privileged_clearance {
+            return Err(candle_core::Error::Msg(
+                "world model: wm.imagined_clearance_limit reads the head's clearance (wm.privileged_clearance = true)".into(),
+            ));
+        }
+        if config.privileged_clearance && config.privileged_weight <= 0.0 {
+            return Err(candle_core::Error::Msg(
+                "world model: wm.privileged_clearance needs a privileged head (wm.privileged_weight > 0)".into(),
+            ));
+        }
         if config.actor_reads_privileged && config.privileged_weight <= 0.0 {
             return Err(candle_core::Error::Msg(
                 "world model: wm.actor_reads_privileged needs a privileged head (wm.privileged_weight > 0)".into(),
@@ -283,7 +317,7 @@ impl WorldModel {
             privileged_head: if config.privileged_weight > 0.0 {
                 Some(Mlp::new(
                     &p.pp("privileged_head"),
-                    &[latent + d, d, FEATURES],
+                    &[latent + d, d, config.privileged_outputs()],
                     Activation::Silu,
                     true,
                 )?)
@@ -374,19 +408,40 @@ impl WorldModel {
     }
 
     /// 1 where the privileged head reads the state of z_t (B, latent) after h_{t−1} (B, width)
-    /// inside the lane, |lateral deviation| ≤ `imagined_lane_limit` × the simulator's limit,
-    /// else 0 (B); None without the rule.
-    pub fn inside_lane(&self, z: &Tensor, h: &Tensor) -> Option<Result<Tensor>> {
-        let limit = self.config.imagined_lane_limit;
-        let head = self.privileged_head.as_ref().filter(|_| limit > 0.0)?;
+    /// as one imagination goes on from, else 0 (B): inside the lane, |lateral deviation| ≤
+    /// `imagined_lane_limit` × the simulator's limit, and clear of traffic, clearance ≥
+    /// `imagined_clearance_limit`; None with neither rule.
+    pub fn imagined_rules(&self, z: &Tensor, h: &Tensor) -> Option<Result<Tensor>> {
+        let (lane, clearance) = (
+            self.config.imagined_lane_limit,
+            self.config.imagined_clearance_limit,
+        );
+        let head = self
+            .privileged_head
+            .as_ref()
+            .filter(|_| lane > 0.0 || clearance > 0.0)?;
         Some((|| {
             let read = head.forward(&Tensor::cat(&[z, h], D::Minus1)?)?;
-            read.narrow(D::Minus1, 0, 1)?
-                .squeeze(D::Minus1)?
-                .abs()?
-                .le(limit)?
-                .to_dtype(z.dtype())
+            let column = |k: usize| read.narrow(D::Minus1, k, 1)?.squeeze(D::Minus1);
+            let mut keep = Tensor::ones(read.dim(0)?, z.dtype(), z.device())?;
+            if lane > 0.0 {
+                keep = keep.mul(&column(0)?.abs()?.le(lane)?.to_dtype(z.dtype())?)?;
+            }
+            if clearance > 0.0 {
+                let metres = column(FEATURES)?.affine(CLEARANCE_RANGE, 0.0)?;
+                keep = keep.mul(&metres.ge(clearance)?.to_dtype(z.dtype())?)?;
+            }
+            Ok(keep)
         })())
+    }
+
+    /// The precision each output of the privileged head is wanted to, (outputs).
+    fn privileged_precision(&self, device: &Device) -> Result<Tensor> {
+        let mut precision = PRECISION.to_vec();
+        if self.config.privileged_clearance {
+            precision.push(CLEARANCE_PRECISION);
+        }
+        Tensor::new(precision.as_slice(), device)
     }
 
     /// The actor's and critic's input from z_t (…, latent) and h_{t−1} (…, width): [z_t, h_{t−1}],
@@ -396,7 +451,7 @@ impl WorldModel {
         let features = Tensor::cat(&[z, h], D::Minus1)?;
         match (&self.privileged_head, self.config.actor_reads_privileged) {
             (Some(head), true) => {
-                let precision = Tensor::new(&PRECISION, z.device())?.to_dtype(z.dtype())?;
+                let precision = self.privileged_precision(z.device())?.to_dtype(z.dtype())?;
                 let read = head.forward(&features)?.broadcast_div(&precision)?.detach();
                 Tensor::cat(&[features, read], D::Minus1)
             }
@@ -468,11 +523,11 @@ impl WorldModel {
             Some(head) => {
                 let target = batch.privileged.as_ref().ok_or_else(|| {
                     candle_core::Error::Msg(
-                        "world model: wm.privileged_weight > 0 needs the replay's privileged state, and this batch has none".into(),
+                        "world model: wm.privileged_weight > 0 needs the replay's privileged state (and its clearance with wm.privileged_clearance), and this batch has none".into(),
                     )
                 })?;
                 let features = Tensor::cat(&[&z, &previous_hidden(&h)?], 2)?;
-                let precision = Tensor::new(&PRECISION, h.device())?;
+                let precision = self.privileged_precision(h.device())?;
                 let error = head
                     .forward(&features)?
                     .sub(&target.to_dtype(h.dtype())?)?
@@ -685,8 +740,8 @@ impl WorldModel {
             let cont = match outcomes {
                 Outcomes::Predict => {
                     let (reward, mut cont) = self.reward_and_continue(&h)?;
-                    if let Some(inside) = self.inside_lane(&z_next, &h) {
-                        cont = cont.mul(&inside?)?;
+                    if let Some(keep) = self.imagined_rules(&z_next, &h) {
+                        cont = cont.mul(&keep?)?;
                     }
                     out.rewards.push(reward.detach());
                     out.continues.push(cont.detach());
