@@ -28,9 +28,11 @@ if [ "$(wasm-bindgen --version 2>/dev/null | awk '{print $2}')" != "$WASM_BINDGE
 fi
 command -v wasm-pack >/dev/null || cargo install wasm-pack --locked
 
-step "chromium and the browser test's npm packages"
+step "chromium, python3-venv and the browser test's npm packages"
 missing=()
 command -v chromium >/dev/null || missing+=(chromium)
+# The Python package's tests need a virtualenv (Debian splits venv and ensurepip out).
+python3 -c 'import ensurepip, venv' 2>/dev/null || missing+=(python3 python3-venv)
 command -v npm >/dev/null || missing+=(nodejs npm)
 if [ ${#missing[@]} -gt 0 ]; then
     SUDO=$([ "$(id -u)" = 0 ] || echo sudo)
@@ -57,6 +59,16 @@ step "the agent recipe end to end at smoke size (scripts/train-agent.sh --smoke)
 rm -rf target/train-agent-smoke
 scripts/train-agent.sh --smoke --out target/train-agent-smoke --export target/train-agent-smoke/export
 
+step "the Python package: wheel (maturin), a virtualenv with gymnasium and numpy only, pytest"
+VENV=target/python-venv
+[ -x "$VENV/bin/python" ] || python3 -m venv "$VENV"
+"$VENV/bin/pip" install -q --disable-pip-version-check maturin gymnasium numpy pytest
+rm -rf target/wheels
+(cd python && CARGO_TARGET_DIR=../target "../$VENV/bin/maturin" build --release -q -o ../target/wheels)
+"$VENV/bin/pip" install -q --disable-pip-version-check --force-reinstall --no-deps target/wheels/dynadreamer-*.whl
+# The seeding test compares an episode with `dynadreamer rollout` from the binary built above.
+DYNADREAMER_BIN=target/debug/dynadreamer tests "$VENV/bin/python" -m pytest python/tests -q -p no:cacheprovider
+
 step "release build of dynadreamer-core for wasm32"
 cargo build --release -p dynadreamer-core --target wasm32-unknown-unknown
 
@@ -67,6 +79,10 @@ step "the demo page in headless Chromium"
 scripts/build-web.sh
 tests node tests/browser/demo.test.mjs --screenshot target/browser/demo.png
 
-read -r passed failed < <(awk '/^test result:/ { p += $4; f += $6 } END { print p + 0, f + 0 }' "$LOG")
+# cargo's "test result: ok. N passed; M failed", pytest's "N passed[, M failed] in S s".
+read -r passed failed < <(awk '
+    /^test result:/ { p += $4; f += $6 }
+    /^[0-9]+ (passed|failed)/ { for (i = 1; i < NF; i++) { if ($(i + 1) ~ /^passed/) p += $i; if ($(i + 1) ~ /^failed/) f += $i } }
+    END { print p + 0, f + 0 }' "$LOG")
 step "all checks passed"
 echo "tests: $passed passed, $failed failed"
