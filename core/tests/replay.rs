@@ -157,22 +157,15 @@ fn privileged_rows_stay_aligned_with_the_steps_through_trim_append_and_files() {
     // A file whose rows do not match its steps is refused, naming the tensor.
     let bytes = data.to_safetensors().unwrap();
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-    let mut tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
-    let short = tensors["privileged"].narrow(0, 0, 5).unwrap();
-    tensors.insert("privileged".into(), short);
-    let broken = safetensors::serialize(tensors.iter(), meta.metadata().clone()).unwrap();
-    let err = Dataset::from_safetensors(&broken)
-        .err()
-        .unwrap()
-        .to_string();
-    assert!(err.contains("`privileged`"), "{err}");
-    let mut tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
-    let short = tensors["clearance"].narrow(0, 0, 5).unwrap();
-    tensors.insert("clearance".into(), short);
-    let broken = safetensors::serialize(tensors.iter(), meta.metadata().clone()).unwrap();
-    let err = Dataset::from_safetensors(&broken)
-        .err()
-        .unwrap()
-        .to_string();
-    assert!(err.contains("`clearance`"), "{err}");
+    for name in ["privileged", "clearance"] {
+        let mut tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
+        let short = tensors[name].narrow(0, 0, 5).unwrap();
+        tensors.insert(name.into(), short);
+        let broken = safetensors::serialize(tensors.iter(), meta.metadata().clone()).unwrap();
+        let err = Dataset::from_safetensors(&broken)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains(&format!("`{name}`")), "{err}");
+    }
 }

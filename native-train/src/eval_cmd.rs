@@ -184,11 +184,15 @@ fn drive_condition(
             obs = step.obs;
             if let Some(end) = end {
                 let share = 1.0 / episodes as f64;
+                let side = match end {
+                    EndEvent::Collision => env_collision_side(&env),
+                    _ => None,
+                };
                 match end {
                     EndEvent::Arrival => m.success += share,
                     EndEvent::Collision => {
                         m.collision += share;
-                        if let Some(side) = env_collision_side(&env) {
+                        if let Some(side) = side {
                             let side = format!("{side:?}").to_lowercase();
                             *m.collision_sides.entry(side).or_default() += share;
                         }
@@ -198,12 +202,9 @@ fn drive_condition(
                     EndEvent::Timeout => m.timeout += share,
                 }
                 m.reward += total * share;
-                let side = match end {
-                    EndEvent::Collision => env_collision_side(&env)
-                        .map(|side| format!(" {side:?}").to_lowercase())
-                        .unwrap_or_default(),
-                    _ => String::new(),
-                };
+                let side = side
+                    .map(|side| format!(" {side:?}").to_lowercase())
+                    .unwrap_or_default();
                 eprintln!(
                     "eval {condition}: episode {}/{episodes} {}{side} at {:.1} m/s ({:.1} reward)",
                     episode + 1,
