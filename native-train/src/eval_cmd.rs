@@ -8,28 +8,18 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use candle_core::Device;
+use dynadreamer_core::agent::pilot::{Driver, Pilot};
 use dynadreamer_core::metrics;
+use dynadreamer_core::metrics::driving::{Condition, DrivingTally};
+use dynadreamer_core::metrics::report::{ConditionMetrics, EpisodeTrace, EvalReport, StateMae};
 use dynadreamer_core::replay::{Dataset, Recorded};
-use dynadreamer_core::sim::clearance::env_collision_side;
-use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, ResetOptions, Scenario, VehicleChoice};
-use dynadreamer_core::sim::task::EndEvent;
+use dynadreamer_core::sim::env::{DrivingEnv, EnvConfig, Scenario};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::eval_report::{ConditionMetrics, EpisodeTrace, EvalReport, StateMae};
 use crate::run_dir::{load_trained_run, TrainedRun};
-use dynadreamer_core::agent::pilot::{Driver, Pilot};
-
-fn condition_vehicle(name: &str) -> Result<VehicleChoice> {
-    Ok(match name {
-        "S1" => VehicleChoice::TrainPool,
-        "S2" => VehicleChoice::Named("Fusorosa".into()),
-        "S3" => VehicleChoice::Named("Microlino".into()),
-        other => bail!("unknown condition `{other}`; choose S1, S2 or S3"),
-    })
-}
 
 /// Drives `episodes` episodes of one condition and measures them.
 fn evaluate_condition(
@@ -38,12 +28,8 @@ fn evaluate_condition(
     episodes: usize,
     seed: u64,
 ) -> Result<(ConditionMetrics, EpisodeTrace)> {
-    let mut m = unmeasured(episodes);
-    let driven = drive_condition(run, condition, episodes, seed, &mut m)?;
-    m.heading_error = metrics::mean(&driven.heading);
-    m.lateral_deviation = metrics::mean(&driven.lateral);
-    m.jerk = metrics::mean(&driven.jerk);
-    m.speed = metrics::mean(&driven.speed);
+    let driven = drive_condition(run, condition, episodes, seed)?;
+    let mut m = driven.tally.finish();
     let mean_or_unmeasured = |xs: &[f64]| {
         if xs.is_empty() {
             f64::NAN
@@ -58,64 +44,31 @@ fn evaluate_condition(
     Ok((m, driven.trace))
 }
 
-/// A condition's metrics before measuring: the figures a condition cannot measure (no episode
-/// long enough for the world-model sequences, no ego-dynamics module for `storm`) stay NaN,
-/// null in eval.json.
-fn unmeasured(episodes: usize) -> ConditionMetrics {
-    let nan = f64::NAN;
-    ConditionMetrics {
-        episodes,
-        psnr: nan,
-        bev_mae: nan,
-        kl: nan,
-        continue_at_end: nan,
-        continue_elsewhere: nan,
-        reward_error: nan,
-        state_mae: StateMae {
-            h1: nan,
-            h3: nan,
-            h5: nan,
-        },
-        param_rel_err: nan,
-        param_log_mse: nan,
-        param_consistency: nan,
-        collision_speed: nan,
-        ..Default::default()
-    }
-}
-
 /// What driving a condition's episodes logs: every step's driving figures and head errors,
 /// the episodes themselves, and episode 0's trace.
-#[derive(Default)]
 struct Driven {
     data: Dataset,
-    heading: Vec<f64>,
-    lateral: Vec<f64>,
-    jerk: Vec<f64>,
-    speed: Vec<f64>,
+    tally: DrivingTally,
     continue_at_end: Vec<f64>,
     continue_elsewhere: Vec<f64>,
     reward_error: Vec<f64>,
     trace: EpisodeTrace,
 }
 
-/// Drives the condition's episodes with the mean action; the end rates and the reward go into
-/// `m`, everything else into the returned log.
+/// Drives the condition's episodes with the mean action.
 fn drive_condition(
     run: &TrainedRun,
     condition: &str,
     episodes: usize,
     seed: u64,
-    m: &mut ConditionMetrics,
 ) -> Result<Driven> {
     let c = &run.config;
     let scenario = Scenario::parse(&c.run.scenario).map_err(anyhow::Error::msg)?;
     let image = c.wm.tokenizer.image;
     let mut env = DrivingEnv::new(EnvConfig::new(scenario).with_bev_size(image))?;
-    let options = ResetOptions {
-        vehicle: condition_vehicle(condition)?,
-        randomise: true,
-    };
+    let options = Condition::parse(condition)
+        .map_err(anyhow::Error::msg)?
+        .reset_options();
     let pilot = Pilot {
         wm: &run.wm,
         actor: Some(run.agent.actor()),
@@ -125,14 +78,16 @@ fn drive_condition(
     let mut actor_rng = ChaCha8Rng::seed_from_u64(seed ^ 0xac7);
     let mut d = Driven {
         data: Dataset::with_frames(image),
-        ..Default::default()
+        tally: DrivingTally::new(episodes),
+        continue_at_end: Vec::new(),
+        continue_elsewhere: Vec::new(),
+        reward_error: Vec::new(),
+        trace: EpisodeTrace::default(),
     };
-    let mut collision_speeds = Vec::new();
     for episode in 0..episodes {
         let (mut obs, info) = env.reset(seed + episode as u64, &options)?;
         let mut driver = Driver::new(c.wm.width, &Device::Cpu)?;
         let mut state = info.ego.to_array().map(|x| x as f32);
-        let mut total = 0.0;
         if episode == 0 {
             d.trace.vehicle = info.vehicle.clone();
             d.trace.theta_true = dynadreamer_core::egodyn::theta_f32(&info.theta);
@@ -167,12 +122,7 @@ fn drive_condition(
                     d.trace.end = format!("{end:?}").to_lowercase();
                 }
             }
-            total += step.reward;
-            d.heading.push(step.info.heading_error.abs());
-            d.lateral.push(step.info.lateral_deviation.abs());
-            d.jerk.push(step.info.jerk);
-            d.speed.push(step.info.speed);
-            let end = step.info.end;
+            let end = d.tally.record(&env, &step);
             let from = Recorded {
                 state,
                 action,
@@ -183,41 +133,10 @@ fn drive_condition(
             state = (d.data).record_transition(from, &step, &info, scenario.name());
             obs = step.obs;
             if let Some(end) = end {
-                let share = 1.0 / episodes as f64;
-                let side = match end {
-                    EndEvent::Collision => env_collision_side(&env),
-                    _ => None,
-                };
-                match end {
-                    EndEvent::Arrival => m.success += share,
-                    EndEvent::Collision => {
-                        m.collision += share;
-                        if let Some(side) = side {
-                            let side = format!("{side:?}").to_lowercase();
-                            *m.collision_sides.entry(side).or_default() += share;
-                        }
-                        collision_speeds.push(step.info.speed);
-                    }
-                    EndEvent::OutOfLane => m.out_of_lane += share,
-                    EndEvent::Timeout => m.timeout += share,
-                }
-                m.reward += total * share;
-                let side = side
-                    .map(|side| format!(" {side:?}").to_lowercase())
-                    .unwrap_or_default();
-                eprintln!(
-                    "eval {condition}: episode {}/{episodes} {}{side} at {:.1} m/s ({:.1} reward)",
-                    episode + 1,
-                    format!("{end:?}").to_lowercase(),
-                    step.info.speed,
-                    total
-                );
+                eprintln!("eval {condition}: episode {}/{episodes} {end}", episode + 1);
                 break;
             }
         }
-    }
-    if !collision_speeds.is_empty() {
-        m.collision_speed = metrics::mean(&collision_speeds);
     }
     Ok(d)
 }

@@ -7,7 +7,7 @@ pub mod cli;
 pub mod cli_choices;
 pub mod config;
 pub mod demonstrations;
-pub mod eval_report;
+
 pub mod latent_cache;
 pub mod metrics;
 pub mod progress;

@@ -12,7 +12,7 @@ use anyhow::{Context, Result};
 use dynadreamer_core::sim::fleet::Theta;
 use plotters::prelude::*;
 
-use crate::eval_report::EpisodeTrace;
+use dynadreamer_core::metrics::report::EpisodeTrace;
 
 /// One curve: (x, y) points and its legend name.
 struct Series {

@@ -10,7 +10,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 
-use crate::eval_report::{ConditionMetrics, EvalReport};
+use dynadreamer_core::metrics::report::{ConditionMetrics, EvalReport};
 
 /// The paper's Table tab:main_results rows: (scenario, method, [S1, S2, S3] × [succ, coll, ool,
 /// t.o., reward]).
@@ -91,6 +91,7 @@ fn method(variant: &str) -> &str {
     match variant {
         "dynadreamer" => "DynaDreamer",
         "storm" => "STORM",
+        "sac" => "SAC (Stable-Baselines3)",
         "no-modulation" => "w/o Modulation",
         other => other,
     }

@@ -4,6 +4,7 @@
 //! `ValueError` carrying the Rust message, and nothing here panics on any input: actions, seeds,
 //! vehicle names and specs are all checked by `core` before they reach the world.
 
+use dynadreamer_core::metrics::driving::{Condition, DrivingTally};
 use dynadreamer_core::sim::env::{
     DrivingEnv, EnvConfig, Info, ResetOptions, Scenario, Step, VehicleChoice,
 };
@@ -32,6 +33,10 @@ struct Simulator {
     running: bool,
     /// θ* of the episode by name, built once at reset and shared by every step's info.
     theta: Option<Py<PyDict>>,
+    /// The evaluation protocol's counts over the steps since `begin_tally`, and how the last
+    /// counted episode ended.
+    tally: Option<DrivingTally>,
+    last_end: Option<String>,
 }
 
 #[pymethods]
@@ -47,6 +52,8 @@ impl Simulator {
             hash: TrajectoryHash::new(),
             running: false,
             theta: None,
+            tally: None,
+            last_end: None,
         })
     }
 
@@ -137,6 +144,49 @@ impl Simulator {
         serde_json::to_string(&spec).map_err(value_error)
     }
 
+    /// Starts counting the evaluation protocol's driving figures (`core::metrics::driving`, the
+    /// counts of `dynadreamer eval`) over every step from here, with rates as shares of
+    /// `episodes`.
+    fn begin_tally(&mut self, episodes: usize) -> PyResult<()> {
+        if episodes == 0 {
+            return Err(value_error("a tally needs at least one episode"));
+        }
+        self.tally = Some(DrivingTally::new(episodes));
+        self.last_end = None;
+        Ok(())
+    }
+
+    /// (episodes ended since `begin_tally`, the last one's end as `dynadreamer eval` logs it).
+    fn tally_progress(&self) -> PyResult<(usize, Option<String>)> {
+        let tally = self
+            .tally
+            .as_ref()
+            .ok_or_else(|| value_error("no tally begun"))?;
+        Ok((tally.ended(), self.last_end.clone()))
+    }
+
+    /// The counted figures as JSON, one condition of `eval.json` (the model figures null).
+    fn tally_json(&self) -> PyResult<String> {
+        let tally = self
+            .tally
+            .as_ref()
+            .ok_or_else(|| value_error("no tally begun"))?;
+        serde_json::to_string(&tally.clone().finish()).map_err(value_error)
+    }
+
+    /// The vehicle choice and randomisation of the protocol's condition `name` (S1, S2, S3), as
+    /// `reset` takes them.
+    #[staticmethod]
+    fn condition_vehicle(name: &str) -> PyResult<(String, bool)> {
+        let options = Condition::parse(name).map_err(value_error)?.reset_options();
+        let vehicle = match options.vehicle {
+            VehicleChoice::TrainPool => "train-pool".to_string(),
+            VehicleChoice::Named(name) => name,
+            other => return Err(value_error(format!("condition {name} drives {other:?}"))),
+        };
+        Ok((vehicle, options.randomise))
+    }
+
     /// The fleet's vehicle names.
     #[staticmethod]
     fn vehicles() -> Vec<String> {
@@ -154,6 +204,11 @@ impl Simulator {
         step: Step,
     ) -> PyResult<(Bound<'py, PyByteArray>, f64, bool, bool, Bound<'py, PyDict>)> {
         hash_step(&mut self.hash, &step);
+        if let Some(tally) = &mut self.tally {
+            if let Some(end) = tally.record(&self.env, &step) {
+                self.last_end = Some(end.to_string());
+            }
+        }
         if step.terminated || step.truncated {
             self.running = false;
         }

@@ -1,7 +1,7 @@
-//! What `dynadreamer eval` writes and `dynadreamer tables` and `report` read: the per-condition
-//! metrics of `eval.json` ([`EvalReport`], [`ConditionMetrics`], [`StateMae`]) and the episode
-//! traces of `eval_traces.json` ([`EpisodeTrace`]), with the serde helpers that keep unmeasured
-//! figures (NaN) as null.
+//! What `dynadreamer eval` and `python/baselines/sac.py` write and `dynadreamer tables` and
+//! `report` read: the per-condition metrics of `eval.json` ([`EvalReport`],
+//! [`ConditionMetrics`], [`StateMae`]) and the episode traces of `eval_traces.json`
+//! ([`EpisodeTrace`]), with the serde helpers that keep unmeasured figures (NaN) as null.
 
 use std::collections::BTreeMap;
 
@@ -91,6 +91,34 @@ pub struct ConditionMetrics {
     /// The ego's mean speed (m/s) at its collisions.
     #[serde(default = "unmeasured", deserialize_with = "nullable")]
     pub collision_speed: f64,
+}
+
+impl ConditionMetrics {
+    /// A condition's metrics before measuring: the figures a condition cannot measure (no
+    /// episode long enough for the world-model sequences, no ego-dynamics module for `storm`,
+    /// no world model at all for a model-free baseline) stay NaN, null in eval.json.
+    pub fn unmeasured(episodes: usize) -> Self {
+        let nan = f64::NAN;
+        ConditionMetrics {
+            episodes,
+            psnr: nan,
+            bev_mae: nan,
+            kl: nan,
+            continue_at_end: nan,
+            continue_elsewhere: nan,
+            reward_error: nan,
+            state_mae: StateMae {
+                h1: nan,
+                h3: nan,
+                h5: nan,
+            },
+            param_rel_err: nan,
+            param_log_mse: nan,
+            param_consistency: nan,
+            collision_speed: nan,
+            ..Default::default()
+        }
+    }
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]

@@ -3,6 +3,13 @@
 //! Chassis parameter estimation: relative error mean (1/7 Σ_k |θ̂_k − θ*_k| / |θ*_k|),
 //! log-space MSE (1/7 Σ_k (ln θ̂_k − ln θ*_k)²) and consistency (the standard deviation of the
 //! per-episode relative error across episodes).
+//!
+//! - [`driving`]: the protocol's conditions (S1/S2/S3) and the driving figures of a condition's
+//!   episodes, shared by every driver (the Rust agents, the expert, Python baselines).
+//! - [`report`]: the shape of `eval.json` and `eval_traces.json`.
+
+pub mod driving;
+pub mod report;
 
 /// Per-parameter relative errors |θ̂ − θ*| / |θ*| (the difference taken in the inputs' type).
 pub fn relative_errors<T, const N: usize>(estimate: &[T; N], truth: &[T; N]) -> [f64; N]
