@@ -105,6 +105,14 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--bev", type=int, default=64, choices=(64, 128))
     p.add_argument("--learning-starts", type=int, default=1_000)
+    p.add_argument("--batch-size", type=int, default=128)
+    p.add_argument(
+        "--train-freq",
+        type=int,
+        default=4,
+        help="env steps per gradient step (SB3's default is 1; 4 is the cpu preset's update ratio "
+        "and what a 2-core CPU affords)",
+    )
     p.add_argument("--checkpoint-every", type=int, default=4_000)
     p.add_argument("--episodes", type=int, default=100, help="evaluation episodes per condition")
     p.add_argument("--eval-seed", type=int, default=DEFAULT_SEED)
@@ -131,11 +139,11 @@ def main() -> None:
         "sac": {
             "buffer_size": args.steps,
             "learning_starts": args.learning_starts,
-            "batch_size": 256,
+            "batch_size": args.batch_size,
             "learning_rate": 3e-4,
             "gamma": 0.99,
             "tau": 0.005,
-            "train_freq": 1,
+            "train_freq": args.train_freq,
             "gradient_steps": 1,
             "ent_coef": "auto",
         },

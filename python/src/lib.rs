@@ -19,6 +19,9 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::{PyByteArray, PyDict, PyList};
 
+/// What `step` returns to Python: (BEV bytes, reward, terminated, truncated, info).
+type StepResult<'py> = (Bound<'py, PyByteArray>, f64, bool, bool, Bound<'py, PyDict>);
+
 fn value_error(e: impl std::fmt::Display) -> PyErr {
     PyValueError::new_err(e.to_string())
 }
@@ -95,12 +98,7 @@ impl Simulator {
     /// One env step with `action` = [throttle/brake, steer]: (BEV bytes, reward, terminated,
     /// truncated, info). A non-finite or out-of-range action, or a step outside an episode,
     /// raises `ValueError` and leaves the world as it was.
-    #[allow(clippy::type_complexity)]
-    fn step<'py>(
-        &mut self,
-        py: Python<'py>,
-        action: Vec<f64>,
-    ) -> PyResult<(Bound<'py, PyByteArray>, f64, bool, bool, Bound<'py, PyDict>)> {
+    fn step<'py>(&mut self, py: Python<'py>, action: Vec<f64>) -> PyResult<StepResult<'py>> {
         let action: [f64; 2] = action.as_slice().try_into().map_err(|_| {
             value_error(format!(
                 "action must hold 2 numbers (throttle/brake, steer), got {}",
@@ -108,7 +106,7 @@ impl Simulator {
             ))
         })?;
         let step = self.env.step(action).map_err(value_error)?;
-        Ok(self.record(py, step)?)
+        self.record(py, step)
     }
 
     /// The privileged expert's action for the current state, [throttle/brake, steer] (it reads
@@ -198,11 +196,7 @@ impl Simulator {
 }
 
 impl Simulator {
-    fn record<'py>(
-        &mut self,
-        py: Python<'py>,
-        step: Step,
-    ) -> PyResult<(Bound<'py, PyByteArray>, f64, bool, bool, Bound<'py, PyDict>)> {
+    fn record<'py>(&mut self, py: Python<'py>, step: Step) -> PyResult<StepResult<'py>> {
         hash_step(&mut self.hash, &step);
         if let Some(tally) = &mut self.tally {
             if let Some(end) = tally.record(&self.env, &step) {
