@@ -188,7 +188,8 @@ def main() -> None:
             reset_num_timesteps=False,
             log_interval=None,
         )
-        save(model, args.out)
+        if model.num_timesteps % args.checkpoint_every:
+            save(model, args.out)
     train_seconds = time.time() - started
     print(f"sac: trained to {model.num_timesteps} env steps ({train_seconds:.0f} s here)", file=sys.stderr)
 
