@@ -7,7 +7,6 @@ pub mod cli;
 pub mod cli_choices;
 pub mod config;
 pub mod demonstrations;
-
 pub mod latent_cache;
 pub mod metrics;
 pub mod progress;

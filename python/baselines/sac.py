@@ -28,12 +28,11 @@ import time
 from pathlib import Path
 
 import gymnasium as gym
-import numpy as np
 import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 
-import dynadreamer
+import dynadreamer  # noqa: F401  (registers DynaDreamer/Urban-v0)
 from dynadreamer.envs import DrivingEnv
 from dynadreamer.evaluation import CONDITIONS, DEFAULT_SEED, eval_report, evaluate
 
