@@ -149,3 +149,126 @@ fn the_expert_can_drive_a_session() {
         .to_string();
     assert!(refused.contains("no actor"), "{refused}");
 }
+
+/// An episode replays from its recording: the `given` driver feeding the recorded actions
+/// drives the same world (same frames, same fingerprint); a given driver needs an action each
+/// tick, a bad action is refused without moving anything, and actions are only taken from
+/// the caller when the `given` driver drives.
+#[test]
+fn a_recorded_episode_replays_to_the_same_world() {
+    use dynadreamer_core::demo::{DriverChoice, EpisodeStart};
+    let (card, wm, actor, ego) = exported();
+    let models = || Models::from_bytes(card.clone(), &wm, Some(&actor), Some(&ego)).unwrap();
+    let mut driven = Session::new(models(), "urban", "Microlino", 9, 2).unwrap();
+    let mut frames = Vec::new();
+    for _ in 0..25 {
+        let t = driven.tick().unwrap();
+        frames.push(t.bev);
+        if t.end.is_some() {
+            break;
+        }
+    }
+    let recording = driven.recording();
+    assert_eq!(recording.actions.len(), frames.len());
+    assert_eq!(recording.fingerprint, driven.fingerprint());
+    assert_eq!(
+        recording.start,
+        EpisodeStart::new("urban", "Microlino", 9, 2)
+    );
+
+    let mut replay = Session::start(models(), recording.start.clone()).unwrap();
+    replay.set_driver(DriverChoice::Given).unwrap();
+    let missing = replay.tick().unwrap_err().to_string();
+    assert!(missing.contains("needs its action"), "{missing}");
+    for bad in [[f32::NAN, 0.0], [0.0, 1.5]] {
+        let err = replay.tick_with(Some(bad)).unwrap_err().to_string();
+        assert!(err.contains("action"), "{err}");
+    }
+    for (i, action) in recording.actions.iter().enumerate() {
+        let t = replay.tick_with(Some(*action)).unwrap();
+        assert_eq!(t.bev, frames[i], "step {i}");
+        assert_eq!(t.action, *action);
+    }
+    assert_eq!(replay.fingerprint(), recording.fingerprint);
+    // Another action sequence is another world.
+    let mut other = Session::start(models(), recording.start.clone()).unwrap();
+    other.set_driver(DriverChoice::Given).unwrap();
+    other.tick_with(Some([1.0, 0.3])).unwrap();
+    assert_ne!(other.fingerprint(), driven.recording().fingerprint);
+    let mut agent = Session::new(models(), "urban", "Microlino", 9, 2).unwrap();
+    let err = agent.tick_with(Some([0.0, 0.0])).unwrap_err().to_string();
+    assert!(err.contains("agent drives"), "{err}");
+}
+
+/// A custom ground-truth chassis (the editor's) is driven as it is: θ* is the spec's own,
+/// without the paper's randomisation; a bad spec is refused with its field's name.
+#[test]
+fn a_custom_chassis_starts_an_episode_with_its_own_theta() {
+    use dynadreamer_core::demo::chassis::ChassisEdit;
+    use dynadreamer_core::demo::EpisodeStart;
+    use dynadreamer_core::sim::fleet::{self, VehicleInstance};
+    let (card, wm, actor, ego) = exported();
+    let models = || Models::from_bytes(card.clone(), &wm, Some(&actor), Some(&ego)).unwrap();
+    let base = fleet::vehicle("Microlino").unwrap();
+    let heavier = ChassisEdit {
+        mass: 1.5 * base.mass,
+        ..ChassisEdit::of(&base)
+    }
+    .apply(&base)
+    .unwrap();
+    let start = EpisodeStart {
+        spec: Some(heavier.clone()),
+        ..EpisodeStart::new("urban", "Microlino", 4, 2)
+    };
+    let mut session = Session::start(models(), start.clone()).unwrap();
+    let t = session.tick().unwrap();
+    let expected = VehicleInstance::nominal(&heavier).theta().to_array();
+    for (got, want) in t.theta_true.iter().zip(expected) {
+        assert!(
+            (f64::from(*got) - want).abs() <= 1e-4 * want,
+            "{got} {want}"
+        );
+    }
+    assert_eq!(t.vehicle, heavier.name);
+    let mut broken = heavier;
+    broken.mass = -1.0;
+    let err = Session::start(
+        models(),
+        EpisodeStart {
+            spec: Some(broken),
+            ..start
+        },
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(err.contains("`mass`"), "{err}");
+}
+
+/// Inline decoding scores imagination: no figure on the first tick, then one per look-ahead
+/// that has a strip behind it, every one a finite PSNR.
+#[test]
+fn inline_ticks_score_their_imagination() {
+    let (card, wm, actor, ego) = exported();
+    let models = Models::from_bytes(card, &wm, Some(&actor), Some(&ego)).unwrap();
+    let mut session = Session::new(models, "highway", "Fusorosa", 2, 3).unwrap();
+    let first = session.tick().unwrap().imagination.unwrap();
+    assert_eq!(first.psnr_by_lookahead, vec![None, None, None]);
+    let mut scored = 0;
+    for tick in 1..5 {
+        let t = session.tick().unwrap();
+        let readout = t.imagination.unwrap();
+        let available = readout.psnr_by_lookahead.iter().flatten().count();
+        assert_eq!(available, tick.min(3), "tick {tick}");
+        assert!(readout
+            .psnr_by_lookahead
+            .iter()
+            .flatten()
+            .all(|db| db.is_finite() && *db > 0.0));
+        scored += available;
+        assert_eq!(readout.frames_scored, scored);
+        if t.end.is_some() {
+            break;
+        }
+    }
+}

@@ -262,3 +262,33 @@ fn the_scaled_pool_reaches_the_microlinos_size_and_keeps_half_the_pool_as_it_is(
         );
     }
 }
+
+/// A spec as `dynadreamer fleet --json` prints it (with its derived θ* and understeer
+/// gradient) reads back as the same spec; `from_text` tells JSON from TOML; unknown JSON keys
+/// and bad values are named.
+#[test]
+fn a_fleet_json_entry_reads_back_as_its_spec() {
+    let spec = fleet::vehicle("Microlino").unwrap();
+    let mut entry = serde_json::to_value(&spec).unwrap();
+    let object = entry.as_object_mut().unwrap();
+    object.insert("theta".into(), serde_json::json!({"m": 1.0}));
+    object.insert("understeer_deg_per_g".into(), serde_json::json!(2.5));
+    let text = serde_json::to_string_pretty(&entry).unwrap();
+    assert_eq!(VehicleSpec::from_json(&text).unwrap(), spec);
+    assert_eq!(
+        VehicleSpec::from_text(&format!("\n  {text}")).unwrap(),
+        spec
+    );
+    assert_eq!(VehicleSpec::from_text(&spec.to_toml()).unwrap(), spec);
+    let turbo = text.replacen("{", "{\"turbo\": true,", 1);
+    let err = VehicleSpec::from_text(&turbo).unwrap_err().to_string();
+    assert!(err.contains("turbo") && err.contains("JSON"), "{err}");
+    let light = serde_json::to_string(&serde_json::json!({"mass": -1.0})).unwrap();
+    assert!(VehicleSpec::from_text(&light).is_err());
+    let mut negative = serde_json::to_value(&spec).unwrap();
+    negative["mass"] = serde_json::json!(-2.0);
+    let err = VehicleSpec::from_json(&negative.to_string())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("`mass`"), "{err}");
+}

@@ -33,7 +33,7 @@ pub enum Command {
         /// Fleet vehicle name (see `dynadreamer fleet`).
         #[arg(long, conflicts_with = "spec")]
         vehicle: Option<String>,
-        /// TOML vehicle spec file.
+        /// A vehicle spec file: TOML, or JSON ending in `.json` (one `fleet --json` entry).
         #[arg(long)]
         spec: Option<String>,
         #[arg(long)]

@@ -4,12 +4,13 @@
 
 use crate::cli_choices::{Driver, Scenario};
 use crate::run_dir::load_export;
+use crate::spec_file::read_spec;
 use std::path::Path;
 use std::time::Instant;
 
 use anyhow::Result;
 use clap::builder::{EnumValueParser, TypedValueParser};
-use dynadreamer_core::demo::{DriverChoice, Session, TickTiming};
+use dynadreamer_core::demo::{DriverChoice, EpisodeStart, Session, TickTiming};
 use dynadreamer_core::metrics::relative_errors;
 use dynadreamer_core::sim::fleet::Theta;
 use serde::Serialize;
@@ -29,6 +30,10 @@ pub struct DemoBench {
     /// The same for the combinations the ODE identifies (`Theta::COMBINATION_NAMES`: Cf/m,
     /// Cr/m, lf·Cf/Iz, lr·Cr/Iz), which the motion pins where m, Iz, Cf and Cr alone are not.
     pub combination_rel_err_5s: [f64; 4],
+    /// θ̂ and θ* themselves at 5 s, averaged over the same episodes ([m, Iz, lf, lr, Cf, Cr,
+    /// δmax], SI units): what a chassis edit moves.
+    pub theta_hat_5s: [f64; 7],
+    pub theta_true_5s: [f64; 7],
     /// The same errors at the episode's first tick (θ̂ from a window of one state, repeated),
     /// over the same episodes: the starting point that θ̂ at 5 s converges from.
     pub theta_rel_err_start: [f64; 7],
@@ -79,6 +84,10 @@ pub struct DemoRun {
     pub scenario: String,
     #[arg(long, default_value = "Microlino")]
     pub vehicle: String,
+    /// A custom ground-truth chassis instead (a vehicle spec file, see `spec_file`), driven
+    /// without randomisation.
+    #[arg(long)]
+    pub spec: Option<std::path::PathBuf>,
     /// Imagined frames per tick.
     #[arg(long, default_value_t = 16)]
     pub horizon: usize,
@@ -106,6 +115,7 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
     let DemoRun {
         ref scenario,
         ref vehicle,
+        ref spec,
         horizon,
         ticks,
         seed,
@@ -125,19 +135,22 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
     // Summed over the episodes that reach 5 s: errors at 5 s and at their first tick.
     let (mut at_5s_sum, mut start_sum, mut at_5s) =
         (ThetaErrors::default(), ThetaErrors::default(), 0usize);
+    let (mut hat_5s, mut true_5s) = ([0.0f64; 7], [0.0f64; 7]);
     let (mut episode_lengths, mut episode_ends) = (Vec::new(), Vec::new());
     let t0 = clock();
     let more = |done: usize, episodes: usize| match episode_count {
         Some(n) => episodes < n,
         None => done < ticks,
     };
+    let spec = spec.as_deref().map(read_spec).transpose()?;
     while more(done, episodes) {
-        let mut session = Session::new(
+        let start = EpisodeStart {
+            spec: spec.clone(),
+            ..EpisodeStart::new(scenario, vehicle, seed + episodes as u64, horizon)
+        };
+        let mut session = Session::start(
             models.take().expect("models return after each episode"),
-            scenario,
-            vehicle,
-            seed + episodes as u64,
-            horizon,
+            start,
         )?;
         session.set_clock(clock);
         session.set_driver(chosen)?;
@@ -156,6 +169,10 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
                 let first = first.get_or_insert_with(|| ThetaErrors::of(&hat, &t.theta_true));
                 if t.step == 50 {
                     at_5s_sum.add(&ThetaErrors::of(&hat, &t.theta_true));
+                    for i in 0..7 {
+                        hat_5s[i] += f64::from(hat[i]);
+                        true_5s[i] += f64::from(t.theta_true[i]);
+                    }
                     start_sum.add(first);
                     at_5s += 1;
                 }
@@ -185,6 +202,8 @@ pub fn bench_demo(weights: &Path, run: &DemoRun) -> Result<DemoBench> {
         episodes,
         theta_rel_err_5s: at_5s_sum.theta.map(|e| e / at_5s as f64),
         combination_rel_err_5s: at_5s_sum.combination.map(|e| e / at_5s as f64),
+        theta_hat_5s: hat_5s.map(|v| v / at_5s as f64),
+        theta_true_5s: true_5s.map(|v| v / at_5s as f64),
         theta_rel_err_start: start_sum.theta.map(|e| e / at_5s as f64),
         combination_rel_err_start: start_sum.combination.map(|e| e / at_5s as f64),
         episodes_at_5s: at_5s,

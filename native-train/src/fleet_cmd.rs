@@ -1,6 +1,8 @@
 //! `dynadreamer fleet` and `dynadreamer chassis`: the fleet read-out and open-ground maneuvers.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
+
+use crate::spec_file::read_spec;
 use dynadreamer_core::sim::fleet::{self, VehicleInstance, VehicleSpec};
 use dynadreamer_core::sim::maneuver::{self, Maneuver, ManeuverReport};
 use serde_json::{json, Value};
@@ -11,12 +13,13 @@ pub fn fleet_entry(spec: &VehicleSpec) -> Value {
     let instance = VehicleInstance::nominal(spec);
     let mut entry = serde_json::to_value(spec).expect("specs serialise");
     let object = entry.as_object_mut().expect("a spec is an object");
+    let [theta, understeer] = VehicleSpec::DERIVED_KEYS;
     object.insert(
-        "theta".into(),
+        theta.into(),
         serde_json::to_value(instance.theta()).expect("theta serialises"),
     );
     object.insert(
-        "understeer_deg_per_g".into(),
+        understeer.into(),
         json!(instance.linear_understeer_gradient().to_degrees() * fleet::GRAVITY),
     );
     entry
@@ -77,11 +80,7 @@ pub enum VehicleSource<'a> {
 pub fn load_vehicle(source: VehicleSource) -> Result<VehicleSpec> {
     Ok(match source {
         VehicleSource::Name(name) => fleet::vehicle(name)?,
-        VehicleSource::SpecFile(path) => {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("reading vehicle spec {path}"))?;
-            VehicleSpec::from_toml(&text).with_context(|| format!("in vehicle spec {path}"))?
-        }
+        VehicleSource::SpecFile(path) => read_spec(std::path::Path::new(path))?,
     })
 }
 

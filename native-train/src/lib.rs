@@ -11,6 +11,7 @@ pub mod latent_cache;
 pub mod metrics;
 pub mod progress;
 pub mod run_dir;
+pub mod spec_file;
 pub mod tables;
 pub mod timing;
 pub mod train_updates;

@@ -254,7 +254,7 @@ fn psnr(a: &Tensor, b: &Tensor) -> Result<f64> {
         .sqr()?
         .mean_all()?
         .to_scalar::<f32>()? as f64;
-    Ok(10.0 * (1.0 / mse.max(1e-10)).log10())
+    Ok(dynadreamer_core::metrics::image::psnr_of_mse(mse))
 }
 
 pub(crate) const K_CTX: usize = 8;

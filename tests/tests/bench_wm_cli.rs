@@ -116,6 +116,7 @@ fn bench_demo_cuts_episodes_and_names_its_driver() {
     let run = |driver| DemoRun {
         scenario: "urban".into(),
         vehicle: "Fusorosa".into(),
+        spec: None,
         horizon: 0,
         ticks: 12,
         seed: 3,

@@ -7,8 +7,10 @@
 //! - [`driving`]: the protocol's conditions (S1/S2/S3) and the driving figures of a condition's
 //!   episodes, shared by every driver (the Rust agents, the expert, Python baselines).
 //! - [`report`]: the shape of `eval.json` and `eval_traces.json`.
+//! - [`image`]: PSNR of BEV frames (the world model's reconstruction and imagination).
 
 pub mod driving;
+pub mod image;
 pub mod report;
 
 /// Per-parameter relative errors |θ̂ − θ*| / |θ*| (the difference taken in the inputs' type).

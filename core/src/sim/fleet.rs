@@ -342,7 +342,7 @@ pub fn steer_curve_gain(curve: &[SteerKnot], v: f64) -> f64 {
 /// Error in a vehicle specification; names the offending field.
 #[derive(Debug, Clone, thiserror::Error, PartialEq)]
 pub enum SpecError {
-    #[error("vehicle spec: invalid TOML: {0}")]
+    #[error("vehicle spec: {0}")]
     Parse(String),
     #[error("vehicle spec `{vehicle}`: field `{field}` {problem}")]
     Invalid {
@@ -357,9 +357,38 @@ pub enum SpecError {
 impl VehicleSpec {
     /// Parses and validates a TOML spec. Unknown keys are rejected by name.
     pub fn from_toml(text: &str) -> Result<Self, SpecError> {
-        let spec: Self = toml::from_str(text).map_err(|e| SpecError::Parse(e.to_string()))?;
+        let spec: Self =
+            toml::from_str(text).map_err(|e| SpecError::Parse(format!("invalid TOML: {e}")))?;
         spec.validate()?;
         Ok(spec)
+    }
+
+    /// The keys `dynadreamer fleet --json` adds to each spec: read-outs that follow from it.
+    pub const DERIVED_KEYS: [&'static str; 2] = ["theta", "understeer_deg_per_g"];
+
+    /// Parses and validates a JSON spec: one object, as `dynadreamer fleet --json` prints each
+    /// vehicle (its derived read-outs, [`VehicleSpec::DERIVED_KEYS`], are dropped). Unknown
+    /// keys are rejected by name.
+    pub fn from_json(text: &str) -> Result<Self, SpecError> {
+        let parse = |e: serde_json::Error| SpecError::Parse(format!("invalid JSON: {e}"));
+        let mut value: serde_json::Value = serde_json::from_str(text).map_err(parse)?;
+        if let Some(entry) = value.as_object_mut() {
+            for key in Self::DERIVED_KEYS {
+                entry.remove(key);
+            }
+        }
+        let spec: Self = serde_json::from_value(value).map_err(parse)?;
+        spec.validate()?;
+        Ok(spec)
+    }
+
+    /// A spec file's text: JSON when it starts with `{`, TOML otherwise.
+    pub fn from_text(text: &str) -> Result<Self, SpecError> {
+        if text.trim_start().starts_with('{') {
+            Self::from_json(text)
+        } else {
+            Self::from_toml(text)
+        }
     }
 
     pub fn to_toml(&self) -> String {
