@@ -79,6 +79,9 @@ step "the demo page in headless Chromium"
 scripts/build-web.sh
 tests node tests/browser/demo.test.mjs --screenshot target/browser/demo.png
 
+step "the demo's modes in headless Chromium: compare, chassis editor, keyboard, replay and links"
+tests node tests/browser/modes.test.mjs --out target/browser
+
 # cargo's "test result: ok. N passed; M failed", pytest's "N passed[, M failed] in S s".
 read -r passed failed < <(awk '
     /^test result:/ { p += $4; f += $6 }

@@ -6,50 +6,28 @@
 // screenshot.
 // Usage: node demo.test.mjs [--screenshot FILE] [--ticks N] [--decoders N] [--vehicle NAME]
 //        [--driver agent|expert]
+// (modes.test.mjs drives the compare mode, the chassis editor, the keyboard and replays.)
 import assert from 'node:assert/strict';
 import { mkdirSync } from 'node:fs';
 import { dirname, resolve } from 'node:path';
-import { chromium } from 'playwright-core';
-import { serve } from '../../scripts/serve.mjs';
+import { arg, launch, measureRate } from './harness.mjs';
 
-const arg = (name, fallback) => {
-  const i = process.argv.indexOf(`--${name}`);
-  return i > 0 ? process.argv[i + 1] : fallback;
-};
 const screenshot = resolve(arg('screenshot', 'target/browser/demo.png'));
 const ticks = Number(arg('ticks', 100));
 const decoders = arg('decoders', null);
 const vehicle = arg('vehicle', 'Microlino');
 const driver = arg('driver', null);
-const executablePath = process.env.CHROMIUM ?? '/usr/bin/chromium';
 
-const server = await serve(0);
-const url = `http://127.0.0.1:${server.address().port}/?speed=max${decoders === null ? '' : `&decoders=${decoders}`}${driver === null ? '' : `&driver=${driver}`}`;
-const browser = await chromium.launch({ executablePath, args: ['--no-sandbox'] });
-const problems = [];
+const { open, close, problems } = await launch();
 try {
-  const page = await browser.newPage({ viewport: { width: 1400, height: 1000 } });
-  page.on('console', (m) => { if (m.type() === 'error' || m.type() === 'warning') problems.push(`console ${m.type()}: ${m.text()}`); });
-  page.on('pageerror', (e) => problems.push(`page error: ${e.message}`));
-  page.on('response', (r) => { if (r.status() >= 400) problems.push(`HTTP ${r.status()}: ${r.url()}`); });
-  page.on('requestfailed', (r) => problems.push(`request failed: ${r.url()}`));
-  page.on('request', (r) => { if (!r.url().startsWith(url.slice(0, url.indexOf('/?')))) problems.push(`request outside the origin: ${r.url()}`); });
-
   const t0 = Date.now();
-  await page.goto(url);
-  await page.waitForFunction(() => window.__ready === true, null, { timeout: 180_000 });
+  const page = await open(`?speed=max${decoders === null ? '' : `&decoders=${decoders}`}${driver === null ? '' : `&driver=${driver}`}`);
   const loadSeconds = (Date.now() - t0) / 1000;
   await page.selectOption('#vehicle', vehicle);
   await page.waitForFunction((v) => document.querySelector('#status').textContent.startsWith(v), vehicle, { timeout: 60_000 });
   const start = await page.evaluate(() => window.__stats.ticks);
-  await page.click('#play');
   // The rate counts from the 10th tick, once workers and caches are warm.
-  await page.waitForFunction((n) => window.__stats.ticks >= n, start + 10, { timeout: 120_000, polling: 10 });
-  const warm = await page.evaluate(() => [window.__stats.ticks, performance.now()]);
-  await page.waitForFunction((n) => window.__stats.ticks >= n, start + ticks, { timeout: 300_000, polling: 10 });
-  const done = await page.evaluate(() => [window.__stats.ticks, performance.now()]);
-  await page.click('#play');
-  const rate = (done[0] - warm[0]) / ((done[1] - warm[1]) / 1000);
+  const rate = await measureRate(page, ticks);
 
   const stats = await page.evaluate(() => window.__stats);
   const blank = await page.evaluate(() => {
@@ -113,6 +91,5 @@ try {
   console.log(`browser test: ok, ${rate.toFixed(1)} ticks/s in headless Chromium with the 16-frame imagined strip`);
   console.log('test result: ok. 1 passed; 0 failed (headless Chromium)');
 } finally {
-  await browser.close();
-  server.close();
+  await close();
 }

@@ -128,15 +128,15 @@ fn gemm_conv_matches_candle_in_wasm() {
 #[wasm_bindgen_test]
 fn demo_runs_an_episode_and_rejects_bad_input() {
     use dynadreamer_core::demo::{seeded_weights, ModelCard};
-    use dynadreamer_web::Demo;
+    use dynadreamer_web::demo::Demo;
     let card = ModelCard::smoke();
     let config = serde_json::to_string(&card).unwrap();
     let weights = seeded_weights(&card, 1).unwrap();
     let (wm, agent, ego) = (weights.wm, weights.actor, weights.egodyn.unwrap());
     let mut demo = Demo::new(&config, &wm, Some(agent.clone()), Some(ego.clone())).unwrap();
     assert!(demo.step().is_err(), "step before reset is an error");
-    assert!(demo.reset("urban", "Batmobile", 1, 4).is_err());
-    demo.reset("urban", "Microlino", 1, 4).unwrap();
+    assert!(demo.reset(start("urban", "Batmobile", 1, 4)).is_err());
+    demo.reset(start("urban", "Microlino", 1, 4)).unwrap();
     let side = demo.frame_size();
     for _ in 0..30 {
         let t = demo.step().unwrap();
@@ -148,11 +148,11 @@ fn demo_runs_an_episode_and_rejects_bad_input() {
             frames.iter().any(|&p| p != frames[0]),
             "imagined frames are not blank"
         );
-        let theta = t.theta_hat();
+        let theta = theta_hat(&t);
         assert_eq!(theta.len(), 7);
         assert!(theta.iter().all(|v| v.is_finite() && *v > 0.0));
-        if t.end().is_some() {
-            demo.reset("urban", "Microlino", 2, 4).unwrap();
+        if !readout(&t)["end"].is_null() {
+            demo.reset(start("urban", "Microlino", 2, 4)).unwrap();
         }
     }
     // Who drives: the agent by default, the expert on request; bad names and an agent without
@@ -160,7 +160,7 @@ fn demo_runs_an_episode_and_rejects_bad_input() {
     assert_eq!(demo.driver(), "agent");
     assert!(demo.set_driver("autopilot").is_err());
     demo.set_driver("expert").unwrap();
-    demo.reset("urban", "Fusorosa", 3, 4).unwrap();
+    demo.reset(start("urban", "Fusorosa", 3, 4)).unwrap();
     assert_eq!(demo.driver(), "expert");
     for _ in 0..10 {
         assert_eq!(demo.step().unwrap().imagined_count(), 4);
@@ -168,7 +168,9 @@ fn demo_runs_an_episode_and_rejects_bad_input() {
     let mut expert_only = Demo::new(&config, &wm, None, Some(ego.clone())).unwrap();
     assert_eq!(expert_only.driver(), "expert");
     assert!(expert_only.set_driver("agent").is_err());
-    expert_only.reset("highway", "Microlino", 1, 2).unwrap();
+    expert_only
+        .reset(start("highway", "Microlino", 1, 2))
+        .unwrap();
     assert!(expert_only.step().is_ok());
     assert!(Demo::new(&config, &wm[..wm.len() / 3], Some(agent), Some(ego)).is_err());
 }
@@ -179,7 +181,7 @@ fn demo_runs_an_episode_and_rejects_bad_input() {
 /// the decoder of other workers gives the same frames; truncated weights are an error.
 #[wasm_bindgen_test]
 fn committed_weights_drive_a_zero_shot_episode() {
-    use dynadreamer_web::{Demo, FrameDecoder};
+    use dynadreamer_web::demo::{Demo, FrameDecoder};
     let config = include_str!("../../www/weights/config.json");
     let wm = include_bytes!("../../www/weights/wm.safetensors");
     let actor = include_bytes!("../../www/weights/actor.safetensors").to_vec();
@@ -191,7 +193,7 @@ fn committed_weights_drive_a_zero_shot_episode() {
     let decoder = FrameDecoder::new(config, wm).unwrap();
     let mut steps = 0;
     let mut seed = 0;
-    demo.reset("urban", "Microlino", seed, 16).unwrap();
+    demo.reset(start("urban", "Microlino", seed, 16)).unwrap();
     while steps < 50 {
         let t = demo.step().unwrap();
         steps += 1;
@@ -204,7 +206,7 @@ fn committed_weights_drive_a_zero_shot_episode() {
             .chunks(4)
             .fold((255u8, 0u8), |(lo, hi), p| (lo.min(p[1]), hi.max(p[1])));
         assert!(hi - lo > 30, "imagined frame is not blank ({lo}..{hi})");
-        let theta = t.theta_hat();
+        let theta = theta_hat(&t);
         assert_eq!(theta.len(), 7);
         for k in 0..7 {
             assert!(
@@ -219,15 +221,33 @@ fn committed_weights_drive_a_zero_shot_episode() {
             // Latents decoded elsewhere: the same pixels (a second session, same seed).
             let mut other = Demo::new(config, wm, Some(actor.clone()), Some(ego.clone())).unwrap();
             other.set_decode_inline(false);
-            other.reset("urban", "Microlino", seed, 16).unwrap();
+            other.reset(start("urban", "Microlino", seed, 16)).unwrap();
             let o = other.step().unwrap();
             assert_eq!(decoder.decode(&o.imagined_latents()).unwrap(), frames);
         }
-        if t.end().is_some() {
+        if !readout(&t)["end"].is_null() {
             seed += 1;
-            demo.reset("urban", "Microlino", seed, 16).unwrap();
+            demo.reset(start("urban", "Microlino", seed, 16)).unwrap();
         }
     }
     assert!(Demo::new(config, &wm[..wm.len() - 1000], Some(actor), Some(ego)).is_err());
     assert!(FrameDecoder::new(config, &wm[..100]).is_err());
+}
+
+fn start(scenario: &str, vehicle: &str, seed: u64, horizon: usize) -> wasm_bindgen::JsValue {
+    let start = dynadreamer_core::demo::EpisodeStart::new(scenario, vehicle, seed, horizon);
+    serde_wasm_bindgen::to_value(&start).unwrap()
+}
+
+fn readout(tick: &dynadreamer_web::demo::DemoTick) -> serde_json::Value {
+    serde_wasm_bindgen::from_value(tick.readout().unwrap()).unwrap()
+}
+
+fn theta_hat(tick: &dynadreamer_web::demo::DemoTick) -> Vec<f32> {
+    readout(tick)["thetaHat"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap() as f32)
+        .collect()
 }

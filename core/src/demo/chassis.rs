@@ -19,6 +19,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::sim::fleet::{SpecError, VehicleSpec};
 
+/// What an edited spec's name ends with (once, however often it is edited).
+pub const EDITED: &str = " (edited)";
+
 /// The editor's values.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -70,7 +73,11 @@ impl ChassisEdit {
         } else {
             base.scaled(self.scale)
         };
-        spec.name = format!("{} (edited)", base.name);
+        spec.name = if base.name.ends_with(EDITED) {
+            base.name.clone()
+        } else {
+            format!("{}{EDITED}", base.name)
+        };
         let gyration = spec.iz / (spec.mass * spec.lf * spec.lr);
         // The tires' stiffness is per newton of load: the same tires under more load.
         let same_tires = spec.mass / self.mass;
@@ -150,6 +157,9 @@ mod tests {
         .apply(&base)
         .unwrap();
         assert!((bigger.wheelbase / base.wheelbase - 2.0).abs() < 1e-12);
+        assert_eq!(bigger.name, "Microlino (edited)");
+        let again = ChassisEdit::of(&bigger).apply(&bigger).unwrap();
+        assert_eq!(again.name, "Microlino (edited)", "edited once, named once");
     }
 
     #[test]
