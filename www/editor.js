@@ -1,6 +1,7 @@
 // The chassis editor: knobs on the current vehicle's spec (core::demo::chassis), or on a spec
 // loaded from a file (TOML, or JSON as `dynadreamer fleet --json` prints a vehicle). "Apply"
-// restarts the episode with the edited ground-truth chassis, and θ̂ re-identifies it online.
+// restarts the episode with the edited ground-truth chassis, and θ̂ re-identifies it online;
+// with "the last episode's actions", the restart replays them, so only the chassis differs.
 // Every value is checked in the worker, as natively; a bad one is named here and nothing else
 // changes.
 
@@ -76,8 +77,9 @@ export async function setupEditor({ worker, vehicle, initial, onApply }) {
       custom = r.spec;
       $('editor-theta').textContent = r.theta.map((v, i) => `${THETA_NAMES[i]} ${v.toPrecision(4)}`).join(', ');
       say(`applied: ${r.spec.name}, driven without randomisation; θ̂ re-identifies it from the restart`);
-      window.__stats.editor = { applied: r.spec.name, theta_true: r.theta };
-      await onApply();
+      const sameActions = $('editor-same-actions').checked;
+      window.__stats.editor = { applied: r.spec.name, theta_true: r.theta, same_actions: sameActions };
+      await onApply({ sameActions });
     } catch (e) {
       say(e.message, true);
       window.__stats.editor = { refused: e.message };

@@ -162,6 +162,7 @@ let thetaSeries = null;
 let egoSeries = null;
 let recording = null; // the last episode's recording, for replay and download
 let replayRecording = null; // the recording the next episode replays
+let replayOnEdit = false; // it replays an episode's actions on an edited chassis
 
 function interval() {
   const speed = ui.speed.value;
@@ -368,7 +369,11 @@ function render(t, parts, follow) {
     s.combination_rel_err_5s = Object.fromEntries(COMBINATIONS.map(([n, , of]) =>
       [n, (of(t.thetaHat) - of(t.thetaTrue)) / of(t.thetaTrue)]));
   }
-  if (t.replayDone) {
+  if (t.replayDone && replayOnEdit) {
+    s.replay = { fingerprint: t.fingerprint, on_edited_chassis: true, steps: t.step };
+    setStatus(`drove the recorded ${t.step} actions again on the edited chassis`);
+    episodeOver = true;
+  } else if (t.replayDone) {
     s.replay = { fingerprint: t.fingerprint, expected: t.replayExpected, identical: t.fingerprint === t.replayExpected, steps: t.step };
     setStatus(s.replay.identical
       ? `replayed ${t.step} steps bit-identically: world fingerprint ${t.fingerprint}`
@@ -636,6 +641,7 @@ function setupRecordingControls() {
       recording = (await sim.call({ type: 'recording' }, 'recording')).recording;
     }
     replayRecording = recording;
+    replayOnEdit = false;
     ui.driver.value = 'replay';
     await newEpisode();
     play();
@@ -655,6 +661,7 @@ function setupRecordingControls() {
     if (!file) return;
     try {
       replayRecording = JSON.parse(await file.text());
+      replayOnEdit = false;
       ui.driver.value = 'replay';
       await newEpisode();
       play();
@@ -673,6 +680,23 @@ function setupRecordingControls() {
 }
 
 let editor = null;
+
+// The editor's Apply: a new episode with the edited chassis; with `sameActions`, the episode
+// so far is replayed on it (its seed and actions, the new spec), so θ̂ answers to the chassis
+// alone and not to a different drive.
+async function applyChassis({ sameActions = false } = {}) {
+  replayOnEdit = false;
+  if (sameActions && window.__stats.ticks > 0) {
+    stop();
+    while (simBusy || pending.size > 0) await new Promise((r) => setTimeout(r, 10));
+    const driven = ui.driver.value === 'replay' ? replayRecording
+      : (await sim.call({ type: 'recording' }, 'recording')).recording;
+    replayRecording = { ...driven, start: { ...driven.start, spec: editor.customSpec() } };
+    replayOnEdit = true;
+    ui.driver.value = 'replay';
+  }
+  await newEpisode();
+}
 
 async function main() {
   for (let k = 1; k <= HORIZON; k++) {
@@ -702,7 +726,7 @@ async function main() {
   imaginedCanvases = makeCanvases($('imagined'), HORIZON);
   setupModeControls();
   editor = await setupEditor({
-    worker: sim, vehicle: () => ui.vehicle.value, initial: state.spec, onApply: () => newEpisode(),
+    worker: sim, vehicle: () => ui.vehicle.value, initial: state.spec, onApply: applyChassis,
   });
   if (state.specError) setStatus(state.specError, true);
 
@@ -713,7 +737,11 @@ async function main() {
   ui.restart.onclick = () => newEpisode();
   ui.vehicle.onchange = () => { editor.forget(); newEpisode(); };
   ui.scenario.onchange = () => newEpisode();
-  ui.driver.onchange = () => { if (ui.driver.value === 'replay') replayRecording = replayRecording ?? recording; newEpisode(); };
+  ui.driver.onchange = () => {
+    replayOnEdit = false;
+    if (ui.driver.value === 'replay') replayRecording = replayRecording ?? recording;
+    newEpisode();
+  };
   ui.seed.onchange = () => newEpisode();
   setupRecordingControls();
   window.__ready = true;

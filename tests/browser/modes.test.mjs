@@ -2,7 +2,8 @@
 // - compare: DynaDreamer and STORM imagine the same episode, two strips of 16 frames each, the
 //   two workers' worlds identical every tick, a running imagination PSNR for each;
 // - editor: the Microlino as specified (no randomisation) driven by the agent, θ̂'s mass at
-//   5 s; then the mass × 1.5, applied: θ̂'s mass at 5 s after the restart moves by over 5 %; a bad value is refused naming its field and
+//   5 s; then the mass × 1.5, applied with the same actions replayed: θ̂'s mass at 5 s after
+//   the restart is over 5 % higher; a bad value is refused naming its field and
 //   the page goes on;
 // - keyboard: held keys throttle and steer the ego (not while a form field has focus);
 // - replay: an agent episode replayed from its recording drives to the same world fingerprint;
@@ -73,14 +74,15 @@ try {
     const [before, trueBefore] = await massAt5s();
     const mass = Number(await page.inputValue('#edit-mass'));
     await page.fill('#edit-mass', String(1.5 * mass));
+    // The agent would drive the heavier car differently, and θ̂ at 5 s depends on the driving
+    // as much as on the chassis (results/demo/README.md): the same actions are replayed on it.
+    await page.check('#editor-same-actions');
     await apply();
     const [after, trueAfter] = await massAt5s();
+    const replayed = await page.evaluate(() => window.__stats.driver);
+    assert.equal(replayed, 'replay', 'the edited chassis drives the recorded actions');
     assert.ok(Math.abs(trueAfter / trueBefore - 1.5) < 1e-3, `θ*'s mass ×1.5: ${trueBefore} → ${trueAfter}`);
-    // The issue's check: the estimate moves. Its direction within one episode is not
-    // reliable: the agent drives the heavier car differently, and m̂ at 5 s depends on the
-    // driving as much as on the mass (natively, at this horizon, seeds 0 and 3 fall, 1 and 2
-    // rise; the mean over 10 episodes rises, results/demo/README.md).
-    assert.ok(Math.abs(after / before - 1) > 0.05, `θ̂'s mass at 5 s moves by more than 5 %: ${before} → ${after}`);
+    assert.ok(after > 1.05 * before, `θ̂'s mass at 5 s rises by more than 5 %: ${before} → ${after}`);
     await page.screenshot({ path: `${out}/demo-editor.png`, fullPage: true });
     // A bad value is refused with its field's name, and the page goes on.
     await page.fill('#edit-lf_share', '1.4');
@@ -89,6 +91,10 @@ try {
     const refused = await page.evaluate(() => window.__stats.editor.refused);
     assert.ok(refused.includes('lf_share'), refused);
     assert.ok(await page.evaluate(() => !document.querySelector('#status').classList.contains('error')));
+    await page.uncheck('#editor-same-actions');
+    const episodes = await page.evaluate(() => window.__stats.episodes);
+    await page.selectOption('#driver', 'agent');
+    await page.waitForFunction((n) => window.__stats.episodes > n, episodes);
     const t = await page.evaluate(() => window.__stats.ticks);
     await playUntil(page, (n) => window.__stats.ticks >= n, t + 3);
     report.editor = { mass_hat_5s: [before, after], mass_true: [trueBefore, trueAfter], refused };
