@@ -358,6 +358,7 @@ function render(t, parts, follow) {
         frames: tick.drawn, running_psnr: tick.imagination?.running_psnr ?? null,
         frames_scored: tick.imagination?.frames_scored ?? 0,
         psnr_by_lookahead: tick.imagination?.psnr_by_lookahead ?? [],
+        timing: Object.fromEntries(PHASES.map((p, i) => [p, tick.timing[i]])),
       }])),
     };
     if (!s.compare.same_world) setStatus(`the two workers' worlds differ at step ${t.step}`, true);
