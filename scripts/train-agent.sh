@@ -3,7 +3,7 @@
 # online training (all three inside `dynadreamer train`, `run.demonstrations` of the preset),
 # the paper's evaluation (S1, S2, S3) and, with --export, the demo's weights.
 #
-#   scripts/train-agent.sh [--smoke] [--out DIR] [--variant dynadreamer|storm]
+#   scripts/train-agent.sh [--smoke] [--out DIR] [--variant dynadreamer|storm|vd-storm|no-modulation]
 #                          [--scenario urban|highway] [--episodes N] [--export DIR]
 #                          [--set KEY=VALUE]...
 #
@@ -35,7 +35,7 @@ while [ $# -gt 0 ]; do
     esac
     shift
 done
-case "$variant" in dynadreamer|storm) ;; *) echo "train-agent.sh: --variant must be dynadreamer or storm" >&2; exit 2 ;; esac
+case "$variant" in dynadreamer|storm|vd-storm|no-modulation) ;; *) echo "train-agent.sh: --variant must be dynadreamer, storm, vd-storm or no-modulation" >&2; exit 2 ;; esac
 case "$scenario" in urban|highway) ;; *) echo "train-agent.sh: --scenario must be urban or highway" >&2; exit 2 ;; esac
 
 if [ "$smoke" = 1 ]; then

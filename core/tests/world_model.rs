@@ -146,7 +146,7 @@ fn imagination_rolls_out_with_the_ego_dynamics_update_and_is_deterministic() {
                 },
                 horizon,
                 &mut rng,
-                |h, _z| h.narrow(1, 0, 2).unwrap().tanh(),
+                |h, _z, _psi| h.narrow(1, 0, 2).unwrap().tanh(),
                 |_psi, a, alive| {
                     steps += 1;
                     ego_actions_seen.push(a.to_vec2::<f32>()?);
@@ -525,7 +525,7 @@ fn privileged_head_learns_its_targets_and_leaves_the_rest_of_the_model_as_it_was
     // Without `actor_reads_privileged` the actor reads [z, h]; with it, the head's reading in
     // units of its precision follows.
     assert_eq!(
-        max_abs_diff(&wm.actor_features(&z, &h).unwrap(), &features),
+        max_abs_diff(&wm.actor_features(&z, &h, None).unwrap(), &features),
         0.0
     );
     assert_eq!(config.actor_inputs(), latent + width);
@@ -534,7 +534,7 @@ fn privileged_head_learns_its_targets_and_leaves_the_rest_of_the_model_as_it_was
         ..config.clone()
     };
     let reader = WorldModel::new(&params, reading.clone()).unwrap();
-    let extended = reader.actor_features(&z, &h).unwrap();
+    let extended = reader.actor_features(&z, &h, None).unwrap();
     assert_eq!(extended.dims(), &[3, reading.actor_inputs()]);
     assert_eq!(reading.actor_inputs(), latent + width + 8);
     let precision =
@@ -598,7 +598,7 @@ fn check_imagined_rule(
             },
             horizon,
             &mut ChaCha8Rng::seed_from_u64(3),
-            |h, _z| h.narrow(1, 0, 2).unwrap().tanh(),
+            |h, _z, _psi| h.narrow(1, 0, 2).unwrap().tanh(),
             |psi, _a, _alive| Ok(psi.clone()),
         )
         .unwrap()
@@ -735,4 +735,33 @@ fn imagined_clearance_limit_ends_imagination_where_the_head_reads_traffic_too_cl
             &["imagined_clearance_limit"],
         );
     }
+}
+
+/// VD-STORM's actor reads ψ_t after [z_t, h_{t−1}] (the paper's injection variant, tex l. 526),
+/// the other methods ignore it, and VD-STORM without ψ is an error; its imagination hands the
+/// actor each step's ψ and the final state's.
+#[test]
+fn vd_storm_feeds_psi_to_the_actor_only() {
+    use dynadreamer_core::wm::model::{WmConfig, WmVariant, WorldModel};
+    let config = WmConfig {
+        variant: WmVariant::VdStorm,
+        ..WmConfig::smoke()
+    };
+    let (latent, width, context) = (config.tokenizer.latent(), config.width, config.context);
+    assert_eq!(config.actor_inputs(), latent + width + context);
+    assert_eq!(WmConfig::smoke().actor_inputs(), latent + width);
+    let params = Params::seeded(3, &Device::Cpu);
+    let wm = WorldModel::new(&params, config.clone()).unwrap();
+    let z = randn(&[2, latent], 1);
+    let h = randn(&[2, width], 2);
+    let psi = randn(&[2, context], 3);
+    let features = wm.actor_features(&z, &h, Some(&psi)).unwrap();
+    let expected = Tensor::cat(&[&z, &h, &psi], 1).unwrap();
+    assert_eq!(max_abs_diff(&features, &expected), 0.0);
+    let err = wm.actor_features(&z, &h, None).unwrap_err().to_string();
+    assert!(err.contains("ψ"), "{err}");
+    // DynaDreamer's actor does not read ψ even when it is there.
+    let dd = WorldModel::new(&Params::seeded(3, &Device::Cpu), WmConfig::smoke()).unwrap();
+    let plain = dd.actor_features(&z, &h, Some(&psi)).unwrap();
+    assert_eq!(plain.dims(), &[2, latent + width]);
 }

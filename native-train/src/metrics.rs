@@ -391,7 +391,7 @@ pub(crate) fn open_loop(
         },
         horizon,
         rng,
-        |_h, _z| {
+        |_h, _z, _psi| {
             let a = logged.narrow(1, (K_CTX + step).min(t - 1), 1)?.squeeze(1)?;
             step += 1;
             Ok(a)

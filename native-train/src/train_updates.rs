@@ -105,7 +105,7 @@ pub(crate) fn world_model_step(
     })
 }
 
-/// The actor's features (`WorldModel::actor_features` of z_t, h_{t−1}; N, F) and the expert's
+/// The actor's features (`WorldModel::actor_features` of z_t, h_{t−1} and ψ_t; N, F) and the expert's
 /// actions (N, 2) at the batch's demonstration steps (replay steps below `labels.len()`) that
 /// have a successor; a sequence's first step counts only where it starts its episode (there
 /// h_{−1} = 0 is right). None when the batch holds no such step.
@@ -136,7 +136,13 @@ pub(crate) fn demonstration_rows(
     if rows.is_empty() {
         return Ok(None);
     }
-    let features = wm.actor_features(&z, &previous_hidden(&h)?)?;
+    let psi = step
+        .batch
+        .psi
+        .as_ref()
+        .map(|p| p.to_dtype(f32))
+        .transpose()?;
+    let features = wm.actor_features(&z, &previous_hidden(&h)?, psi.as_ref())?;
     let features = features.reshape((b * t, features.dim(2)?))?;
     let n = rows.len();
     let index = Tensor::from_vec(rows, n, device)?;

@@ -265,7 +265,7 @@ fn time_update(config: &WmConfig, kernels: Kernels, updates: usize) -> Result<(W
             },
             16,
             &mut rng,
-            |h, _z| h.narrow(1, 0, 2)?.tanh(),
+            |h, _z, _psi| h.narrow(1, 0, 2)?.tanh(),
             |p, _a, _alive| Ok(p.clone()),
         )?;
         Ok(())

@@ -1,6 +1,7 @@
 //! The actor π_θ(a | s) (DESIGN.md §6): an MLP on the state features
-//! (`WorldModel::actor_features`: [z, h], plus the privileged head's reading where enabled; no
-//! variant feeds ψ to it yet, VD-STORM included, DESIGN.md §5) to a bounded normal per action dimension, mean tanh(m) ∈ (−1, 1) and standard
+//! (`WorldModel::actor_features`: [z, h], then ψ for VD-STORM, plus the privileged head's
+//! reading where enabled; DESIGN.md §5) to a bounded normal per action dimension, mean
+//! tanh(m) ∈ (−1, 1) and standard
 //! deviation σ = σ_min + (σ_max − σ_min)·sigmoid(s + 2) ∈ (0.1, 1). Samples are drawn from our
 //! seeded stream (candle's CPU generator cannot be seeded) and clipped to [−1, 1] before they
 //! reach the world model or the car; REINFORCE scores the unclipped sample.

@@ -244,8 +244,8 @@ impl Agent {
             start,
             horizon,
             wm_rng,
-            |h, z| {
-                let features = wm.actor_features(z, h)?;
+            |h, z, psi| {
+                let features = wm.actor_features(z, h, psi)?;
                 let sample = self.actor.dist(&features)?.sample(actor_rng)?;
                 samples.push(sample.clone());
                 clip_action(&sample)
@@ -253,10 +253,14 @@ impl Agent {
             next_psi,
         )?;
         let mut features = Vec::with_capacity(horizon + 1);
-        for (z, h) in imagined.latents.iter().zip(&imagined.hidden) {
-            features.push(wm.actor_features(z, h)?);
+        for (i, (z, h)) in imagined.latents.iter().zip(&imagined.hidden).enumerate() {
+            features.push(wm.actor_features(z, h, imagined.psi.get(i))?);
         }
-        features.push(wm.actor_features(&imagined.final_latent, &imagined.final_hidden)?);
+        features.push(wm.actor_features(
+            &imagined.final_latent,
+            &imagined.final_hidden,
+            imagined.final_psi.as_ref(),
+        )?);
         Ok(Rollout {
             features,
             samples,

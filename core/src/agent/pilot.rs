@@ -80,7 +80,8 @@ impl Pilot<'_> {
         })
     }
 
-    /// a_t from the actor on [z_t, h_{t−1}]: a clipped sample when exploring, else the mean.
+    /// a_t from the actor on [z_t, h_{t−1}] (and ψ_t, for VD-STORM): a clipped sample when
+    /// exploring, else the mean.
     pub fn choose(
         &self,
         driver: &Driver,
@@ -93,7 +94,10 @@ impl Pilot<'_> {
                 "pilot: no actor weights to choose an action".into(),
             ));
         };
-        let features = self.wm.actor_features(&seen.z, &driver.hidden)?;
+        let psi = seen.psi.as_ref().map(|p| p.squeeze(1)).transpose()?;
+        let features = self
+            .wm
+            .actor_features(&seen.z, &driver.hidden, psi.as_ref())?;
         let a = actor.act(&features, actor_rng, explore)?.to_vec2::<f32>()?;
         Ok([a[0][0], a[0][1]])
     }
@@ -125,8 +129,11 @@ impl Pilot<'_> {
             horizon,
             Outcomes::Skip,
             rng,
-            |h, z| match self.actor {
-                Some(actor) => Ok(actor.dist(&self.wm.actor_features(z, h)?)?.mean.detach()),
+            |h, z, psi| match self.actor {
+                Some(actor) => Ok(actor
+                    .dist(&self.wm.actor_features(z, h, psi)?)?
+                    .mean
+                    .detach()),
                 None => Tensor::from_slice(&held, (1, 2), h.device()),
             },
             |p, _a, _alive| Ok(p.clone()),

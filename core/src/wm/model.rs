@@ -1,8 +1,9 @@
 //! The world model (paper Eq. `eq:wm-loss`, Eq. `eq:dd-loss`; DESIGN.md §5): tokenizer,
 //! token stem [z_t, a_t] → two-layer MLP with LayerNorm, the causal Transformer, and heads on
 //! h_t for the prior of z_{t+1}, the reward r_t (symlog two-hot) and the continuation flag.
-//! ψ enters detached (stop-gradient): through AdaLN/PreMod for DynaDreamer, concatenated at the
-//! stem for `no-modulation`, not at all for `storm` and `vd-storm`.
+//! ψ enters detached (stop-gradient) where the method's switches say (`method`): through
+//! AdaLN/PreMod for DynaDreamer, concatenated at the stem for `no-modulation`, into the
+//! actor-critic's input only for `vd-storm`, nowhere for `storm`.
 //!
 //! Optionally (`privileged_weight` > 0, a deviation listed in README "Design") a head on
 //! the actor's input [z_t, h_{t−1}] regresses the privileged state of step t (lateral
@@ -17,54 +18,15 @@ use serde::{Deserialize, Serialize};
 use super::dist::{
     kl_losses, masked_mean, straight_through_sample, two_hot_nll, unimix_probs, TwoHot,
 };
+pub use super::method::WmVariant;
 use super::tokenizer::{Tokenizer, TokenizerConfig};
-use super::transformer::{BlockKind, KvCache, Transformer, TransformerConfig};
+use super::transformer::{KvCache, Transformer, TransformerConfig};
 use crate::nn::{layer_norm, silu_with, Activation, Kernels, Linear, Mlp, Params};
 use crate::sim::clearance::{CLEARANCE_PRECISION, CLEARANCE_RANGE};
 use crate::sim::privileged::{FEATURES, PRECISION};
 
 /// Global-norm clip of world-model gradients (STORM and DreamerV3 use 1000 on their losses).
 pub const GRAD_CLIP: f64 = 1000.0;
-
-/// Which world model the same code builds.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum WmVariant {
-    /// AdaLN + RoPE + PreMod conditioned on ψ.
-    Dynadreamer,
-    /// STORM: post-LN blocks, absolute positions, no ψ.
-    Storm,
-    /// ψ concatenated at the stem, STORM blocks and absolute positions.
-    NoModulation,
-    /// STORM's world model; ψ exists for the agent only.
-    VdStorm,
-}
-
-impl WmVariant {
-    /// Whether the variant computes ψ (every variant but STORM).
-    pub fn uses_psi(self) -> bool {
-        self != Self::Storm
-    }
-
-    pub fn parse(name: &str) -> std::result::Result<Self, String> {
-        match name {
-            "dynadreamer" => Ok(Self::Dynadreamer),
-            "storm" => Ok(Self::Storm),
-            "no-modulation" => Ok(Self::NoModulation),
-            "vd-storm" => Ok(Self::VdStorm),
-            other => Err(format!(
-                "unknown world-model variant `{other}`; choose dynadreamer, storm, no-modulation or vd-storm"
-            )),
-        }
-    }
-
-    fn block(&self) -> BlockKind {
-        match self {
-            Self::Dynadreamer => BlockKind::Modulated,
-            _ => BlockKind::PostNorm,
-        }
-    }
-}
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -140,13 +102,17 @@ impl WmConfig {
 
     /// Width of the actor's and critic's input ([`WorldModel::actor_features`]).
     pub fn actor_inputs(&self) -> usize {
-        self.tokenizer.latent()
-            + self.width
-            + if self.actor_reads_privileged {
-                self.privileged_outputs()
-            } else {
-                0
-            }
+        let psi = if self.variant.switches().actor_reads_psi {
+            self.context
+        } else {
+            0
+        };
+        let privileged = if self.actor_reads_privileged {
+            self.privileged_outputs()
+        } else {
+            0
+        };
+        self.tokenizer.latent() + self.width + psi + privileged
     }
 
     fn transformer(&self) -> TransformerConfig {
@@ -157,7 +123,7 @@ impl WmConfig {
             ffn: 4 * self.width,
             max_len: self.seq_len.max(64),
             context: self.context,
-            block: self.variant.block(),
+            block: self.variant.switches().block,
         }
     }
 }
@@ -293,7 +259,7 @@ impl WorldModel {
         let latent = config.tokenizer.latent();
         let stem_inputs = latent
             + 2
-            + if config.variant == WmVariant::NoModulation {
+            + if config.variant.switches().psi_at_stem {
                 config.context
             } else {
                 0
@@ -332,14 +298,15 @@ impl WorldModel {
 
     /// Tokens e_t (B, T, width) of latents z (B, T, latent), actions (B, T, 2) and ψ.
     pub fn embed(&self, z: &Tensor, actions: &Tensor, psi: Option<&Tensor>) -> Result<Tensor> {
-        let input = match (self.config.variant, psi) {
-            (WmVariant::NoModulation, Some(psi)) => Tensor::cat(&[z, actions, psi], D::Minus1)?,
-            (WmVariant::NoModulation, None) => {
-                return Err(candle_core::Error::Msg(
-                    "world model: no-modulation needs ψ".into(),
-                ))
+        let input = match (self.config.variant.switches().psi_at_stem, psi) {
+            (true, Some(psi)) => Tensor::cat(&[z, actions, psi], D::Minus1)?,
+            (true, None) => {
+                return Err(candle_core::Error::Msg(format!(
+                    "world model: {:?} reads ψ at the stem; it needs ψ",
+                    self.config.variant
+                )))
             }
-            _ => Tensor::cat(&[z, actions], D::Minus1)?,
+            (false, _) => Tensor::cat(&[z, actions], D::Minus1)?,
         };
         let h = silu_with(
             &layer_norm(&self.stem_in.forward(&input)?, 1e-5)?,
@@ -350,10 +317,7 @@ impl WorldModel {
 
     /// ψ as the transformer takes it (only DynaDreamer's blocks read it).
     fn block_psi<'a>(&self, psi: Option<&'a Tensor>) -> Option<&'a Tensor> {
-        match self.config.variant {
-            WmVariant::Dynadreamer => psi,
-            _ => None,
-        }
+        psi.filter(|_| self.config.variant.switches().psi_modulates_blocks)
     }
 
     /// Runs tokens through the transformer after `cache`.
@@ -444,15 +408,27 @@ impl WorldModel {
         Tensor::new(precision.as_slice(), device)
     }
 
-    /// The actor's and critic's input from z_t (…, latent) and h_{t−1} (…, width): [z_t, h_{t−1}],
-    /// followed with `actor_reads_privileged` by the privileged head's reading of them divided
-    /// by the features' precision, detached (the agent's losses never train the world model).
-    pub fn actor_features(&self, z: &Tensor, h: &Tensor) -> Result<Tensor> {
-        let features = Tensor::cat(&[z, h], D::Minus1)?;
+    /// The actor's and critic's input from z_t (…, latent), h_{t−1} (…, width) and ψ_t (…, |ψ|):
+    /// [z_t, h_{t−1}], then ψ_t for methods whose actor reads it (VD-STORM), then with
+    /// `actor_reads_privileged` the privileged head's reading of [z_t, h_{t−1}] divided by the
+    /// features' precision, detached (the agent's losses never train the world model). ψ is
+    /// ignored by the other methods and an error when missing for VD-STORM.
+    pub fn actor_features(&self, z: &Tensor, h: &Tensor, psi: Option<&Tensor>) -> Result<Tensor> {
+        let state = Tensor::cat(&[z, h], D::Minus1)?;
+        let features = match (self.config.variant.switches().actor_reads_psi, psi) {
+            (true, Some(psi)) => Tensor::cat(&[&state, &psi.detach()], D::Minus1)?,
+            (true, None) => {
+                return Err(candle_core::Error::Msg(format!(
+                    "world model: the {:?} actor reads ψ; it needs ψ",
+                    self.config.variant
+                )))
+            }
+            (false, _) => state.clone(),
+        };
         match (&self.privileged_head, self.config.actor_reads_privileged) {
             (Some(head), true) => {
                 let precision = self.privileged_precision(z.device())?.to_dtype(z.dtype())?;
-                let read = head.forward(&features)?.broadcast_div(&precision)?.detach();
+                let read = head.forward(&state)?.broadcast_div(&precision)?.detach();
                 Tensor::cat(&[features, read], D::Minus1)
             }
             _ => Ok(features),
@@ -597,6 +573,10 @@ pub struct Imagined {
     pub continues: Vec<Tensor>,
     /// ν_t of each step (1 while the sample has not been predicted to terminate), (H, B).
     pub alive: Vec<Tensor>,
+    /// ψ_t the actor saw at each step, (H, B, |ψ|), and ψ_H of the final state; empty and None
+    /// for methods without ψ.
+    pub psi: Vec<Tensor>,
+    pub final_psi: Option<Tensor>,
     /// The state after the last action, s_H = (h_H, z_H ~ prior(h_H)), for bootstrapping.
     pub final_hidden: Tensor,
     pub final_latent: Tensor,
@@ -630,7 +610,7 @@ impl WorldModel {
         start: WarmUp<'_>,
         horizon: usize,
         rng: &mut ChaCha8Rng,
-        policy: impl FnMut(&Tensor, &Tensor) -> Result<Tensor>,
+        policy: impl FnMut(&Tensor, &Tensor, Option<&Tensor>) -> Result<Tensor>,
         next_psi: impl FnMut(&Tensor, &Tensor, &Tensor) -> Result<Tensor>,
     ) -> Result<Imagined> {
         let start = self.warm_up(start, rng)?;
@@ -683,7 +663,7 @@ impl WorldModel {
         horizon: usize,
         outcomes: Outcomes,
         rng: &mut ChaCha8Rng,
-        mut policy: impl FnMut(&Tensor, &Tensor) -> Result<Tensor>,
+        mut policy: impl FnMut(&Tensor, &Tensor, Option<&Tensor>) -> Result<Tensor>,
         mut next_psi: impl FnMut(&Tensor, &Tensor, &Tensor) -> Result<Tensor>,
     ) -> Result<Imagined> {
         let RolloutStart {
@@ -709,6 +689,8 @@ impl WorldModel {
             rewards: Vec::new(),
             continues: Vec::new(),
             alive: Vec::new(),
+            psi: Vec::new(),
+            final_psi: None,
             final_hidden: h.clone(),
             final_latent: Tensor::zeros((b, c.latent()), candle_core::DType::F32, &device)?,
         };
@@ -723,7 +705,10 @@ impl WorldModel {
                 psi_t =
                     Some(next_psi(p, &previous_action, &previous_alive.unsqueeze(1)?)?.detach());
             }
-            let action = policy(&h, &z)?.detach();
+            let action = policy(&h, &z, psi_t.as_ref())?.detach();
+            if let Some(p) = &psi_t {
+                out.psi.push(p.clone());
+            }
             out.hidden.push(h.clone());
             out.latents.push(z.clone());
             out.actions.push(action.clone());
@@ -756,6 +741,11 @@ impl WorldModel {
                 alive = alive.mul(&cont.ge(0.5)?.to_dtype(candle_core::DType::F32)?)?;
             }
             z = z_next;
+        }
+        // ψ_H of the final state, for an actor-critic that reads it (its value bootstraps).
+        if let (Some(p), true) = (&psi_t, self.config.variant.switches().actor_reads_psi) {
+            out.final_psi =
+                Some(next_psi(p, &previous_action, &previous_alive.unsqueeze(1)?)?.detach());
         }
         out.final_latent = z;
         out.final_hidden = h;
