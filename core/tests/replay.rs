@@ -26,6 +26,12 @@ fn a_replay_round_trips_through_its_file_and_a_truncated_file_is_an_error() {
     assert_eq!(back, data);
     let err = Dataset::from_safetensors(&bytes[..bytes.len() / 2]).unwrap_err();
     assert!(err.to_string().contains("driving data"), "{err}");
+    // The same data is the same bytes: the metadata's two keys (vehicles, scenarios) came out
+    // in a hash map's order, different from one map to the next, before the header was sorted.
+    for _ in 0..20 {
+        assert!(data.to_safetensors().unwrap() == bytes);
+    }
+    assert!(back.to_safetensors().unwrap() == bytes);
 }
 
 /// A training run's first checkpoint can come before its first episode ends: the file then

@@ -70,6 +70,35 @@ fn data_error(message: String) -> candle_core::Error {
     candle_core::Error::Msg(format!("driving data: {message}"))
 }
 
+/// safetensors writes its metadata map in a `HashMap`'s order, which changes from one process
+/// to the next: the header is rewritten with every key sorted, so that the same data gives the
+/// same bytes. The sorted header has the same length, so the padding and offsets stay.
+fn with_sorted_header(mut bytes: Vec<u8>) -> Result<Vec<u8>> {
+    use std::collections::BTreeMap;
+    let corrupt = || data_error("safetensors wrote a header it cannot read back".into());
+    let len = bytes
+        .get(..8)
+        .and_then(|b| <[u8; 8]>::try_from(b).ok())
+        .map(|b| u64::from_le_bytes(b) as usize)
+        .filter(|&n| bytes.len() >= 8 + n)
+        .ok_or_else(corrupt)?;
+    let mut header: BTreeMap<String, serde_json::Value> =
+        serde_json::from_slice(&bytes[8..8 + len]).map_err(|_| corrupt())?;
+    if let Some(meta) = header.get_mut("__metadata__") {
+        let sorted: BTreeMap<String, serde_json::Value> =
+            serde_json::from_value(meta.take()).map_err(|_| corrupt())?;
+        *meta = serde_json::to_value(sorted).map_err(|_| corrupt())?;
+    }
+    let text = serde_json::to_string(&header).map_err(|_| corrupt())?;
+    if text.len() > len {
+        return Err(corrupt());
+    }
+    let region = &mut bytes[8..8 + len];
+    region[..text.len()].copy_from_slice(text.as_bytes());
+    region[text.len()..].fill(b' ');
+    Ok(bytes)
+}
+
 impl Dataset {
     /// An empty dataset recording `frame_size`² BEV frames (0: none), e.g. a replay buffer.
     pub fn with_frames(frame_size: usize) -> Self {
@@ -324,8 +353,9 @@ impl Dataset {
             let column = self.clearance[..n].to_vec();
             tensors.push(("clearance", Tensor::from_vec(column, n, &cpu)?));
         }
-        safetensors::serialize(tensors.iter().map(|(k, t)| (*k, t)), Some(metadata))
-            .map_err(|e| data_error(e.to_string()))
+        let bytes = safetensors::serialize(tensors.iter().map(|(k, t)| (*k, t)), Some(metadata))
+            .map_err(|e| data_error(e.to_string()))?;
+        with_sorted_header(bytes)
     }
 
     /// Reads [`Dataset::to_safetensors`] bytes; any inconsistency is an error naming it.
