@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Fails when a command file of native-train/src imports another command file, or when two
-# files of native-train/src or core/src import each other (a two-file circle). farm-studio
+# Fails when a command file of native-train/src imports another command file, or when files of
+# native-train/src or core/src import each other in a circle of any length. farm-studio
 # (`look`) draws the whole picture; this is the part CI keeps true.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -45,13 +45,34 @@ def edges(root, crate):
                     deps.add(cand); break
         out[name] = deps - {name}
     return out, files
+def circles(g):
+    """Strongly connected components of more than one file (Tarjan), each sorted."""
+    index, low, stack, on, found = {}, {}, [], set(), []
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v); on.add(v)
+        for w in sorted(g.get(v, ())):
+            if w not in index:
+                visit(w); low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            part = []
+            while True:
+                w = stack.pop(); on.discard(w); part.append(w)
+                if w == v:
+                    break
+            if len(part) > 1:
+                found.append(sorted(part))
+    for v in sorted(g):
+        if v not in index:
+            visit(v)
+    return found
 for root, crate in [(pathlib.Path("core/src"), "crate"), (src, "crate")]:
     g, files = edges(root, crate)
-    for a, deps in g.items():
-        for b in deps:
-            if a < b and a in g.get(b, set()):
-                bad.append(f"{files[a]} and {files[b]} import each other")
+    for part in circles(g):
+        bad.append("an import circle: " + " -> ".join(str(files[m]) for m in part))
 if bad:
     print("\n".join(bad)); sys.exit(1)
-print("imports: no command imports another, no two files import each other")
+print("imports: no command imports another, no import circle among the files of core/src or native-train/src")
 PY
