@@ -204,8 +204,7 @@ fn every_parameter_receives_a_gradient_once_the_zero_layers_have_moved() {
         trainer.update(&data).unwrap();
         let m = &trainer.model;
         let c = &m.config;
-        let idx: Vec<usize> = data.origins().into_iter().step_by(7).take(32).collect();
-        let batch = data.batch(&idx, c.window, c.k_pred, m.device()).unwrap();
+        let batch = spaced_batch(&data, m, 7, 32, c.k_pred);
         let (losses, _) = m.losses(&batch).unwrap();
         let grads = losses.total.backward().unwrap();
         let missing = dynadreamer_core::nn::missing_gradients(&m.vars(), &grads).unwrap();
@@ -228,8 +227,7 @@ fn no_gradient_crosses_the_detached_rollout_steps() {
     let data = small_data();
     let m = model(Variant::Full);
     let c = &m.config;
-    let idx: Vec<usize> = data.origins().into_iter().step_by(5).take(8).collect();
-    let mut batch = data.batch(&idx, c.window, c.k_pred, m.device()).unwrap();
+    let mut batch = spaced_batch(&data, &m, 5, 8, c.k_pred);
     let origin = Var::from_tensor(&batch.origin).unwrap();
     batch.origin = origin.as_tensor().clone();
     let encoded = m
@@ -382,8 +380,7 @@ fn imagination_alive_mask_freezes_terminated_samples() {
     let data = small_data();
     let m = model(Variant::Full);
     let c = &m.config;
-    let idx: Vec<usize> = data.origins().into_iter().step_by(3).take(4).collect();
-    let batch = data.batch(&idx, c.window, 1, m.device()).unwrap();
+    let batch = spaced_batch(&data, &m, 3, 4, 1);
     let ctx = m
         .imagination_start(&batch.window_states, &batch.window_actions)
         .unwrap();

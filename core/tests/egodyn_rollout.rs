@@ -6,7 +6,9 @@
 
 use candle_core::{Device, Tensor};
 use dynadreamer_core::egodyn::train::Trainer;
-use dynadreamer_core::egodyn::{EgoDynConfig, EgoDynamics, Normaliser, RolloutContext, STATE_DIM};
+use dynadreamer_core::egodyn::{
+    EgoDynConfig, EgoDynamics, Normaliser, RecentActions, RolloutContext, STATE_DIM,
+};
 
 mod common;
 use common::*;
@@ -31,6 +33,16 @@ struct OneSample {
     state: Tensor,
 }
 
+impl OneSample {
+    /// The prediction of `m` from this sample's θ, ψ and a_t, at `state` after `recent`.
+    fn predict(&self, m: &EgoDynamics, state: &Tensor, recent: &RecentActions) -> Vec<f32> {
+        values(
+            &m.predict(&self.psi, state, &self.action, recent, &self.theta)
+                .unwrap(),
+        )
+    }
+}
+
 fn one_sample(config: &EgoDynConfig) -> OneSample {
     OneSample {
         theta: row(&theta_of("Model3")),
@@ -49,28 +61,21 @@ fn the_residual_reads_the_recent_actions_and_with_velocities_only_not_the_accele
         ..EgoDynConfig::smoke()
     };
     let m = model_with_live_residual(config.clone());
-    let OneSample {
-        theta,
-        psi,
-        action,
-        window,
-        state,
-    } = one_sample(&config);
-    let recent = m.recent_actions(&window).unwrap();
-    let predict =
-        |state: &Tensor, recent| values(&m.predict(&psi, state, &action, recent, &theta).unwrap());
-    let base = predict(&state, &recent);
+    let s = one_sample(&config);
+    let recent = m.recent_actions(&s.window).unwrap();
+    let base = s.predict(&m, &s.state, &recent);
     // Other accelerations (ax, ay, ω̇) in x_t: the same prediction.
     let other_accelerations = row(&[12.0, 0.1, -2.0, 3.0, 0.08, -1.0]);
-    assert_eq!(predict(&other_accelerations, &recent), base);
+    assert_eq!(s.predict(&m, &other_accelerations, &recent), base);
     // Another a_{t−1}: another prediction.
-    let other_window = window
+    let other_window = s
+        .window
         .slice_assign(
             &[0..1, config.window - 1..config.window, 0..2],
             &Tensor::ones((1, 1, 2), candle_core::DType::F32, &Device::Cpu).unwrap(),
         )
         .unwrap();
-    let moved = predict(&state, &m.recent_actions(&other_window).unwrap());
+    let moved = s.predict(&m, &s.state, &m.recent_actions(&other_window).unwrap());
     let change: f32 = moved.iter().zip(&base).map(|(a, b)| (a - b).abs()).sum();
     assert!(
         change > 1e-4,
@@ -81,20 +86,11 @@ fn the_residual_reads_the_recent_actions_and_with_velocities_only_not_the_accele
         residual_velocities_only: false,
         ..config
     });
-    let p = |s: &Tensor| {
-        values(
-            &reads_all
-                .predict(
-                    &psi,
-                    s,
-                    &action,
-                    &reads_all.recent_actions(&window).unwrap(),
-                    &theta,
-                )
-                .unwrap(),
-        )
-    };
-    assert_ne!(p(&state), p(&other_accelerations));
+    let recent_all = reads_all.recent_actions(&s.window).unwrap();
+    assert_ne!(
+        s.predict(&reads_all, &s.state, &recent_all),
+        s.predict(&reads_all, &other_accelerations, &recent_all)
+    );
 }
 
 /// A live-residual smoke model with H = 3, a batch of four origins with `horizon` next steps
@@ -113,10 +109,7 @@ fn rollout_setup(
         ..EgoDynConfig::smoke()
     };
     let m = model_with_live_residual(config.clone());
-    let idx: Vec<usize> = data.origins().into_iter().step_by(5).take(4).collect();
-    let batch = data
-        .batch(&idx, config.window, horizon, m.device())
-        .unwrap();
+    let batch = spaced_batch(&data, &m, 5, 4, horizon);
     let encoded = m
         .encode(&batch.window_states, &batch.window_actions)
         .unwrap();
@@ -165,23 +158,17 @@ fn the_residual_reads_the_context_age_only_when_told_to_and_the_rollout_counts_i
         ..EgoDynConfig::smoke()
     };
     let m = model_with_live_residual(config.clone());
-    let OneSample {
-        theta,
-        psi,
-        action,
-        window,
-        state,
-    } = one_sample(&config);
-    let fresh = m.recent_actions(&window).unwrap();
+    let s = one_sample(&config);
+    let fresh = m.recent_actions(&s.window).unwrap();
     assert_eq!(fresh.context_age, 0);
-    let later = fresh.after(&action).unwrap().after(&action).unwrap();
+    let later = fresh.after(&s.action).unwrap().after(&s.action).unwrap();
     assert_eq!(later.context_age, 2);
     let aged = |m: &EgoDynamics, age| {
-        let recent = dynadreamer_core::egodyn::RecentActions {
+        let recent = RecentActions {
             context_age: age,
             ..fresh.clone()
         };
-        values(&m.predict(&psi, &state, &action, &recent, &theta).unwrap())
+        s.predict(m, &s.state, &recent)
     };
     let change: f32 = aged(&m, 0)
         .iter()
@@ -378,8 +365,7 @@ fn the_consistency_loss_trains_only_the_encoder_and_counts_with_its_weight() {
     };
     let m = build(1.0);
     let c = &m.config;
-    let idx: Vec<usize> = data.origins().into_iter().step_by(7).take(32).collect();
-    let batch = data.batch(&idx, c.window, c.k_pred, m.device()).unwrap();
+    let batch = spaced_batch(&data, &m, 7, 32, c.k_pred);
     let encoded = m
         .encode(&batch.window_states, &batch.window_actions)
         .unwrap();
@@ -472,8 +458,7 @@ fn an_imagination_encoder_starts_as_the_identifier_and_trains_alone() {
     let m = shared.with_imagination_encoder(with.clone()).unwrap();
     assert_eq!(m.config, with);
     let c = &m.config;
-    let idx: Vec<usize> = data.origins().into_iter().step_by(5).take(64).collect();
-    let batch = data.batch(&idx, c.window, c.k_pred, m.device()).unwrap();
+    let batch = spaced_batch(&data, &m, 5, 64, c.k_pred);
     let (states, actions) = (&batch.window_states, &batch.window_actions);
     let theta = m.encode(states, actions).unwrap().theta_hat;
     let copy = m.reencode(states, actions, &theta).unwrap();

@@ -281,16 +281,9 @@ fn kl_terms_honour_free_bits() {
 
 #[test]
 fn tokenizer_shapes_at_64_and_128() {
-    use dynadreamer_core::wm::tokenizer::{Tokenizer, TokenizerConfig};
     for size in [64, 128] {
         let params = Params::seeded(1, &Device::Cpu);
-        let config = TokenizerConfig {
-            image: size,
-            channels: 4,
-            groups: 32,
-            classes: 32,
-        };
-        let tok = Tokenizer::new(&params, config).unwrap();
+        let tok = tokenizer(&params, size, 4, 32);
         let images = bev_batch(size, 2);
         let logits = tok.encode(&images).unwrap();
         assert_eq!(logits.dims(), [2, 32, 32]);
@@ -303,15 +296,8 @@ fn tokenizer_shapes_at_64_and_128() {
 
 #[test]
 fn decoding_sampled_latents_by_their_columns_equals_the_dense_decode() {
-    use dynadreamer_core::wm::tokenizer::{Tokenizer, TokenizerConfig};
     let params = Params::seeded(3, &Device::Cpu);
-    let config = TokenizerConfig {
-        image: 64,
-        channels: 4,
-        groups: 32,
-        classes: 32,
-    };
-    let tok = Tokenizer::new(&params, config).unwrap();
+    let tok = tokenizer(&params, 64, 4, 32);
     let columns = tok.from_latent_columns().unwrap();
     let logits = tok.encode(&bev_batch(64, 3)).unwrap();
     let probs = candle_nn::ops::softmax_last_dim(&logits).unwrap();
@@ -362,15 +348,8 @@ fn decoding_sampled_latents_by_their_columns_equals_the_dense_decode() {
 
 #[test]
 fn tokenizer_overfits_a_tiny_batch_through_straight_through_samples() {
-    use dynadreamer_core::wm::tokenizer::{Tokenizer, TokenizerConfig};
     let params = Params::seeded(2, &Device::Cpu);
-    let config = TokenizerConfig {
-        image: 64,
-        channels: 8,
-        groups: 32,
-        classes: 32,
-    };
-    let tok = Tokenizer::new(&params, config).unwrap();
+    let tok = tokenizer(&params, 64, 8, 32);
     let images = bev_batch(64, 4);
     let mut opt = dynadreamer_core::optim::Adam::new(params.vars().into_values(), 2e-3).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(3);

@@ -199,18 +199,11 @@ fn imagination_rolls_out_with_the_ego_dynamics_update_and_is_deterministic() {
 #[test]
 fn tokenizer_gemm_and_candle_kernels_give_the_same_loss_and_gradients() {
     use dynadreamer_core::nn::Kernels;
-    use dynadreamer_core::wm::tokenizer::{Tokenizer, TokenizerConfig};
     let images = bev_batch(64, 3);
     let run = |conv: Kernels| {
         let params = Params::seeded(4, &Device::Cpu);
         params.set_kernels(conv);
-        let config = TokenizerConfig {
-            image: 64,
-            channels: 8,
-            groups: 8,
-            classes: 8,
-        };
-        let tok = Tokenizer::new(&params, config).unwrap();
+        let tok = tokenizer(&params, 64, 8, 8);
         let logits = tok.encode(&images).unwrap();
         let decoded = tok.decode(&logits.flatten_from(1).unwrap()).unwrap();
         let loss = tok.reconstruction_loss(&decoded, &images).unwrap();

@@ -10,6 +10,8 @@ use std::collections::BTreeMap;
 
 use anyhow::{Context, Result};
 use dynadreamer_core::sim::fleet::Theta;
+use plotters::coord::types::RangedCoordf64;
+use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use dynadreamer_core::metrics::report::EpisodeTrace;
@@ -68,6 +70,17 @@ fn line_chart(path: &Path, title: &str, x_label: &str, series: &[Series]) -> Res
             .label(&s.name)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
     }
+    legend_and_save(&mut chart, &root)
+}
+
+/// Both kinds of chart here: SVG, f64 by f64 axes.
+type Chart<'a, 'b> = ChartContext<'a, SVGBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// Draws the legend of the labelled series and writes the SVG.
+fn legend_and_save<'a, 'b: 'a>(
+    chart: &mut Chart<'a, 'b>,
+    root: &DrawingArea<SVGBackend<'b>, Shift>,
+) -> Result<()> {
     chart
         .configure_series_labels()
         .background_style(WHITE.mix(0.8))
@@ -302,11 +315,5 @@ fn failure_modes(path: &Path, eval: &serde_json::Value) -> Result<()> {
             .label(*kind)
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], color.filled()));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()?;
-    root.present()?;
-    Ok(())
+    legend_and_save(&mut chart, &root)
 }

@@ -2,7 +2,7 @@
 //! MoDem's demonstrations and pretraining, the privileged head, DAgger's relabelling and the
 //! cloning weight's schedule.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use dynadreamer_train::config::TrainConfig;
 use dynadreamer_train::train_cmd::train;
@@ -23,6 +23,15 @@ fn fresh_dir(name: &str) -> PathBuf {
     dir
 }
 
+/// Every line of a run's `metrics.jsonl`, parsed.
+fn metrics_lines(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
 /// `run.imagination_starts` tops the batch's own windows up with windows of cached posterior
 /// samples from the whole replay, and DreamerV3's continuation weights train on them.
 #[test]
@@ -36,11 +45,9 @@ fn extra_imagination_starts_come_from_across_the_replay() {
         ])
         .unwrap();
     train(&config, &dir, false, |_, _| {}).unwrap();
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .filter(|l: &serde_json::Value| l.get("updates").is_some())
+    let lines: Vec<serde_json::Value> = metrics_lines(&dir)
+        .into_iter()
+        .filter(|l| l.get("updates").is_some())
         .collect();
     assert!(!lines.is_empty());
     let batch_windows = config.wm.batch * (config.wm.seq_len - config.run.imagination_context + 1);
@@ -63,11 +70,7 @@ fn extra_imagination_starts_come_from_across_the_replay() {
     // Without the option the starts are the batch's windows only.
     let _ = std::fs::remove_dir_all(&dir);
     train(&base, &dir, false, |_, _| {}).unwrap();
-    let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
-    for l in text
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
-    {
+    for l in metrics_lines(&dir) {
         if let Some(starts) = l["imagination"]["starts"].as_u64() {
             assert!(starts as usize <= batch_windows, "{l}");
         }
@@ -90,16 +93,9 @@ fn demonstrations_seed_the_replay_pretrain_and_clone() {
         "run.demonstrations.cloning_weight=1.0",
         "run.demonstrations.cloning_decay_updates=4",
     ]);
-    let lines = |dir: &std::path::Path| -> Vec<serde_json::Value> {
-        std::fs::read_to_string(dir.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| serde_json::from_str(l).unwrap())
-            .collect()
-    };
     let whole = root.join("whole");
     train(&config, &whole, false, |_, _| {}).unwrap();
-    let log = lines(&whole);
+    let log = metrics_lines(&whole);
     // The first episode is the expert's (the demonstrations run past step 100 to its end).
     let first = log
         .iter()
@@ -153,7 +149,7 @@ fn demonstrations_seed_the_replay_pretrain_and_clone() {
     assert_eq!(labels["labels"].dims(), [replay.len(), 2]);
     // And one privileged row per step: the world model's auxiliary targets, were they asked for.
     assert!(replay.has_privileged(), "{} rows", replay.privileged.len());
-    assert!(lines(&resumed)
+    assert!(metrics_lines(&resumed)
         .iter()
         .all(|l| l.get("pretrain_updates").is_none()));
     train(&config, &resumed, true, |_, _| {}).unwrap();
@@ -163,7 +159,7 @@ fn demonstrations_seed_the_replay_pretrain_and_clone() {
             .cloned()
             .collect()
     };
-    assert_eq!(pretrain_of(&lines(&resumed)), pretrain_of(&log));
+    assert_eq!(pretrain_of(&metrics_lines(&resumed)), pretrain_of(&log));
 
     // Pretraining or cloning without demonstrations is a named error.
     let bad = smoke_with(&["run.demonstrations.pretrain_updates=5"]);
@@ -189,10 +185,8 @@ fn privileged_targets_train_the_world_model_from_the_replay() {
         "wm.privileged_weight=1.0",
     ]);
     train(&config, &root, false, |_, _| {}).unwrap();
-    let privileged: Vec<f64> = std::fs::read_to_string(root.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+    let privileged: Vec<f64> = metrics_lines(&root)
+        .into_iter()
         .filter(|l| l.get("pretrain_updates").is_some())
         .map(|l| l["wm"]["privileged"].as_f64().unwrap())
         .collect();

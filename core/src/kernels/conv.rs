@@ -26,7 +26,7 @@ use std::sync::Mutex;
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::elementwise::{silu_all, silu_grad_all};
-use super::gemm::{gemm_into, gemm_raw, View};
+use super::gemm::{gemm_into, gemm_threads, View};
 use super::{cpu_slice, fail, for_each_chunk, needs_grad, threads, with_data};
 
 /// The large image side of a convolution: N images of C channels, H × W, read by a k × k
@@ -378,7 +378,9 @@ fn tap_sum(
             };
             // SAFETY: tile `index` writes only columns c0..c0 + width of every row of `out`
             // (m × n, row stride n), which no other tile touches, and `out` outlives the loop.
-            let r = unsafe { gemm_raw(dst.at(c0), n, m * n - c0, tap > 0, m, width, k, lhs, rhs) };
+            let r = unsafe {
+                gemm_threads(dst.at(c0), n, m * n - c0, tap > 0, m, width, k, lhs, rhs, 1)
+            };
             if let Err(e) = r {
                 *lock(&result) = Err(e);
                 return;

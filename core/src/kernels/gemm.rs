@@ -67,30 +67,13 @@ pub(super) fn gemm_into(
     }
 }
 
-/// `gemm_into` on one thread through a raw destination of `dst_len` elements.
+/// `gemm_into` through a raw destination of `dst_len` elements.
 ///
 /// # Safety
 /// `dst` must be valid for writes of `dst_len` elements that nothing else reads or writes
 /// during the call.
 #[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn gemm_raw(
-    dst: *mut f32,
-    dst_rs: usize,
-    dst_len: usize,
-    accumulate: bool,
-    m: usize,
-    n: usize,
-    k: usize,
-    lhs: View,
-    rhs: View,
-) -> Result<()> {
-    gemm_threads(dst, dst_rs, dst_len, accumulate, m, n, k, lhs, rhs, 1)
-}
-
-/// # Safety
-/// As `gemm_raw`.
-#[allow(clippy::too_many_arguments)]
-unsafe fn gemm_threads(
+pub(super) unsafe fn gemm_threads(
     dst: *mut f32,
     dst_rs: usize,
     dst_len: usize,

@@ -108,3 +108,40 @@ pub fn bev_batch(size: usize, count: usize) -> Tensor {
         .contiguous()
         .unwrap()
 }
+
+/// A tokenizer for `image`-px frames with `channels` in its first conv layer and a latent of
+/// `groups` × `groups` classes, its weights drawn in `params`.
+pub fn tokenizer(
+    params: &dynadreamer_core::nn::Params,
+    image: usize,
+    channels: usize,
+    groups: usize,
+) -> dynadreamer_core::wm::tokenizer::Tokenizer {
+    use dynadreamer_core::wm::tokenizer::{Tokenizer, TokenizerConfig};
+    let config = TokenizerConfig {
+        image,
+        channels,
+        groups,
+        classes: groups,
+    };
+    Tokenizer::new(params, config).unwrap()
+}
+
+/// A batch of `count` origins of `data`, every `every`-th, with `horizon` next steps, for the
+/// window of `m`.
+pub fn spaced_batch(
+    data: &Dataset,
+    m: &EgoDynamics,
+    every: usize,
+    count: usize,
+    horizon: usize,
+) -> dynadreamer_core::egodyn::loss::Batch {
+    let idx: Vec<usize> = data
+        .origins()
+        .into_iter()
+        .step_by(every)
+        .take(count)
+        .collect();
+    data.batch(&idx, m.config.window, horizon, m.device())
+        .unwrap()
+}
