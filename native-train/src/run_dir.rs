@@ -75,6 +75,13 @@ pub struct RunInfo {
 
 /// Loads a trained module from its run folder.
 pub fn load_egodyn_run(dir: &Path) -> Result<(EgoDynamics, RunInfo)> {
+    if dir.is_file() {
+        bail!(
+            "{} is a file: an ego-dynamics run is the folder that `egodyn train --out` wrote \
+             (run.json and weights.safetensors), e.g. results/egodyn/scaled-pool/scaled",
+            dir.display()
+        );
+    }
     let info: RunInfo = serde_json::from_str(
         &std::fs::read_to_string(dir.join("run.json"))
             .with_context(|| format!("reading {}/run.json", dir.display()))?,

@@ -157,6 +157,9 @@ fn bad_inputs_are_clear_errors() {
     std::fs::write(&broken, b"not a safetensors file").unwrap();
     let err = run_dir::load_data(&broken).unwrap_err();
     assert!(format!("{err:#}").contains("driving data"), "{err:#}");
+    // `egodyn eval --weights` given the weights file instead of its run folder.
+    let err = egodyn_cmd::eval_cmd(&broken, None).unwrap_err();
+    assert!(format!("{err:#}").contains("is a file"), "{err:#}");
     let err = egodyn_cmd::train_cmd(
         std::slice::from_ref(&broken),
         Variant::Full,
