@@ -110,18 +110,19 @@ try {
     await page.waitForFunction(() => window.__stats.step >= 14, null, { timeout: 60_000 });
     const throttled = await page.evaluate(() => window.__stats.action);
     await page.keyboard.up('ArrowUp');
-    await page.keyboard.down('KeyA');
-    const s0 = await page.evaluate(() => window.__stats.step);
-    await page.waitForFunction((n) => window.__stats.step >= n + 4, s0, { timeout: 60_000 });
-    const steered = await page.evaluate(() => window.__stats.action);
-    await page.keyboard.up('KeyA');
+    // The action after `key` has been held for 4 more steps.
+    const heldAction = async (key) => {
+      await page.keyboard.down(key);
+      const from = await page.evaluate(() => window.__stats.step);
+      await page.waitForFunction((n) => window.__stats.step >= n + 4, from, { timeout: 60_000 });
+      const action = await page.evaluate(() => window.__stats.action);
+      await page.keyboard.up(key);
+      return action;
+    };
+    const steered = await heldAction('KeyA');
     // Keys typed into a form field do not drive.
     await page.focus('#seed');
-    await page.keyboard.down('KeyD');
-    const s1 = await page.evaluate(() => window.__stats.step);
-    await page.waitForFunction((n) => window.__stats.step >= n + 4, s1, { timeout: 60_000 });
-    const typed = await page.evaluate(() => window.__stats.action);
-    await page.keyboard.up('KeyD');
+    const typed = await heldAction('KeyD');
     await page.click('#play');
     assert.ok(throttled[0] > 0.9, `held ↑ throttles: ${throttled}`);
     assert.ok(steered[1] > 0.1, `held A steers left: ${steered}`);
