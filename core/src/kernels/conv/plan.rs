@@ -1,14 +1,5 @@
-//! Gemm-based 2-D convolution and transposed convolution for training (the tokenizer of
-//! DESIGN.md §5). candle 0.11 runs the input gradient of `conv2d` and the forward of
-//! `conv_transpose2d` through a direct kernel without gemm, which keeps a training step at
-//! 12-15% of this machine's peak; here both ops are candle `CustomOp3`s over (input, weight,
-//! bias) whose forward and backward are a few large gemms.
-//!
-//! Layouts (all f32, row-major, contiguous):
-//! - conv2d: input (N, C, H, W), weight (O, C, k, k), bias (O) → (N, O, Hₒ, Wₒ) with
-//!   Hₒ = (H + 2p − k)/s + 1.
-//! - conv_transpose2d: input (N, C, h, w), weight (C, O, k, k), bias (O) → (N, O, H, W) with
-//!   H = (h − 1)s − 2p + k; it is the adjoint of conv2d in its input.
+//! The layouts and gemm formulations under the convolutions of [`super`] (the tokenizer of
+//! DESIGN.md §5).
 //!
 //! Method (implicit gemm, no im2col): with q = k/s (the kernel must be a multiple of the
 //! stride), the padded image is rearranged space-to-depth into a matrix X with one row per
@@ -23,33 +14,32 @@
 
 use std::sync::Mutex;
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::Result;
 
-use super::elementwise::{silu_all, silu_grad_all};
-use super::gemm::{gemm_into, gemm_threads, View};
-use super::{cpu_slice, fail, for_each_chunk, needs_grad, threads, with_data};
+use super::super::gemm::{gemm_into, gemm_threads, View};
+use super::super::{fail, for_each_chunk, threads};
 
 /// The large image side of a convolution: N images of C channels, H × W, read by a k × k
 /// kernel with stride s and zero padding p into Hₒ × Wₒ outputs.
 #[derive(Clone, Copy, Debug, PartialEq)]
-struct Plan {
-    batch: usize,
-    channels: usize,
-    height: usize,
-    width: usize,
-    out_h: usize,
-    out_w: usize,
-    stride: usize,
-    pad: usize,
+pub(super) struct Plan {
+    pub(super) batch: usize,
+    pub(super) channels: usize,
+    pub(super) height: usize,
+    pub(super) width: usize,
+    pub(super) out_h: usize,
+    pub(super) out_w: usize,
+    pub(super) stride: usize,
+    pub(super) pad: usize,
     /// Kernel taps per dimension after space-to-depth: k / s.
-    taps: usize,
+    pub(super) taps: usize,
     /// Block grid: Hₒ + q − 1 by Wₒ + q − 1.
-    grid_h: usize,
-    grid_w: usize,
+    pub(super) grid_h: usize,
+    pub(super) grid_w: usize,
 }
 
 impl Plan {
-    fn new(
+    pub(super) fn new(
         (batch, channels, height, width): (usize, usize, usize, usize),
         kernel: usize,
         stride: usize,
@@ -91,7 +81,7 @@ impl Plan {
     }
 
     /// Grid columns: N·grid_h·grid_w.
-    fn columns(&self) -> usize {
+    pub(super) fn columns(&self) -> usize {
         self.batch * self.grid_h * self.grid_w
     }
 
@@ -145,7 +135,7 @@ impl Plan {
 
     /// Space-to-depth: X[(c·s + r)·s + t][(n·grid_h + i)·grid_w + j] =
     /// image[n][c][i·s + r − p][j·s + t − p], zero outside the image, `stored_columns` wide.
-    fn space_to_depth(&self, image: &[f32]) -> Vec<f32> {
+    pub(super) fn space_to_depth(&self, image: &[f32]) -> Vec<f32> {
         let s = self.stride;
         let mut x = vec![0f32; self.rows() * self.stored_columns()];
         for_each_chunk(&mut x, self.stored_columns(), |row, dst| {
@@ -158,7 +148,7 @@ impl Plan {
 
     /// The adjoint of `space_to_depth`: each image pixel takes its one entry of X; pixels no tap
     /// reads (beyond the last window) get zero.
-    fn depth_to_space(&self, x: &[f32]) -> Vec<f32> {
+    pub(super) fn depth_to_space(&self, x: &[f32]) -> Vec<f32> {
         let s = self.stride;
         let columns = self.stored_columns();
         let plane = self.height * self.width;
@@ -182,7 +172,7 @@ impl Plan {
     }
 
     /// (N, C', Hₒ, Wₒ) outputs → (C', columns) on the grid, zero off the outputs.
-    fn onto_grid(&self, y: &[f32], channels: usize) -> Vec<f32> {
+    pub(super) fn onto_grid(&self, y: &[f32], channels: usize) -> Vec<f32> {
         let (ho, wo, m) = (self.out_h, self.out_w, self.columns());
         let mut grid = vec![0f32; channels * m];
         for_each_chunk(&mut grid, m, |o, dst| {
@@ -197,7 +187,7 @@ impl Plan {
     }
 
     /// (C', ≥ columns) grid with row stride `stride` → (N, C', Hₒ, Wₒ), plus `bias[c']`.
-    fn off_grid(
+    pub(super) fn off_grid(
         &self,
         grid: &[f32],
         stride: usize,
@@ -236,7 +226,7 @@ impl Plan {
 
     /// w (O, C, k, k) → q² matrices W_ab (O × C·s²), tap-major:
     /// W_ab[o][(c·s + r)·s + t] = w[o][c][a·s + r][b·s + t].
-    fn pack_weight(&self, w: &[f32], outputs: usize) -> Vec<f32> {
+    pub(super) fn pack_weight(&self, w: &[f32], outputs: usize) -> Vec<f32> {
         let (rows, s2) = (self.rows(), self.stride * self.stride);
         let indices = self.packed_indices(outputs);
         let kk = indices.len();
@@ -251,7 +241,7 @@ impl Plan {
     }
 
     /// The inverse of `pack_weight`.
-    fn unpack_weight(&self, packed: &[f32], outputs: usize) -> Vec<f32> {
+    pub(super) fn unpack_weight(&self, packed: &[f32], outputs: usize) -> Vec<f32> {
         let (rows, s2) = (self.rows(), self.stride * self.stride);
         let indices = self.packed_indices(outputs);
         let kk = indices.len();
@@ -273,7 +263,7 @@ impl Plan {
     }
 
     /// Y (O × columns) = Σ_ab W_ab · X[:, c + offset_ab] for every grid column c.
-    fn forward(&self, packed: &[f32], x: &[f32], outputs: usize) -> Result<Vec<f32>> {
+    pub(super) fn forward(&self, packed: &[f32], x: &[f32], outputs: usize) -> Result<Vec<f32>> {
         let (rows, m, stored) = (self.rows(), self.columns(), self.stored_columns());
         let taps: Vec<_> = self
             .tap_offsets()
@@ -284,7 +274,12 @@ impl Plan {
 
     /// dX (C·s² × stored) = Σ_ab W_abᵀ · dY[:, c − offset_ab] (zero before the first column):
     /// the adjoint of `forward` in X, written column by column so tiles never overlap.
-    fn input_grad(&self, packed: &[f32], dy: &[f32], outputs: usize) -> Result<Vec<f32>> {
+    pub(super) fn input_grad(
+        &self,
+        packed: &[f32],
+        dy: &[f32],
+        outputs: usize,
+    ) -> Result<Vec<f32>> {
         let (rows, m, stored) = (self.rows(), self.columns(), self.stored_columns());
         let lead = stored - m;
         // dY with `lead` zero columns in front, so column c − offset reads lead + c − offset.
@@ -306,8 +301,127 @@ impl Plan {
         tap_sum(rows, stored, outputs, &taps, &tail, stored)
     }
 
+    /// The transposed conv's forward without the grid: `depth_to_space(input_grad(packed,
+    /// onto_grid(y)))` plus the bias, with the same sums in the same order, so the same bits.
+    ///
+    /// `input_grad` multiplies over every block of the (Hₒ + q − 1)(Wₒ + q − 1) grid, but only
+    /// Hₒ·Wₒ of its columns are non-zero in dY: at 4 × 4 that is 25 columns for 16, and over
+    /// the decoder about 30 % more products than needed. Here each tap's product
+    /// Z_ab = W_abᵀ · Y runs on the Hₒ·Wₒ input columns only, and block (i + a, j + b) adds
+    /// Z_ab's column (i, j), the taps in `input_grad`'s order (a tap that reads padding there
+    /// adds an exact zero, so leaving it out changes no bit). The images go in one chunk per
+    /// thread, so in wasm one gemm per tap spans the whole batch (fewer, larger products were
+    /// faster there than cache-sized ones); how the batch is cut changes no bit.
+    pub(super) fn transposed_forward(
+        &self,
+        packed: &[f32],
+        y: &[f32],
+        inputs: usize,
+        bias: &[f32],
+    ) -> Result<Vec<f32>> {
+        let images = self.batch.div_ceil(threads()).max(1);
+        self.transposed_forward_by(packed, y, inputs, bias, images)
+    }
+
+    /// `transposed_forward` with `images` images per chunk.
+    fn transposed_forward_by(
+        &self,
+        packed: &[f32],
+        y: &[f32],
+        inputs: usize,
+        bias: &[f32],
+        images: usize,
+    ) -> Result<Vec<f32>> {
+        let plane = self.height * self.width;
+        let mut image = vec![0f32; self.image_len()];
+        let result = Mutex::new(Ok(()));
+        for_each_chunk(&mut image, images * self.channels * plane, |index, dst| {
+            let first = index * images;
+            let count = dst.len() / (self.channels * plane);
+            if let Err(e) = self.transposed_chunk(packed, y, inputs, bias, first, count, dst) {
+                *lock(&result) = Err(e);
+            }
+        });
+        result.into_inner().unwrap_or(Ok(()))?;
+        Ok(image)
+    }
+
+    /// `transposed_forward` for images first..first + count into `dst`, their output planes.
+    #[allow(clippy::too_many_arguments)]
+    fn transposed_chunk(
+        &self,
+        packed: &[f32],
+        y: &[f32],
+        inputs: usize,
+        bias: &[f32],
+        first: usize,
+        count: usize,
+        dst: &mut [f32],
+    ) -> Result<()> {
+        let (s, q, p) = (self.stride, self.taps, self.pad);
+        let (ho, wo) = (self.out_h, self.out_w);
+        let (rows, cells) = (self.rows(), ho * wo);
+        let cols = count * cells;
+        // Y as (inputs × count·Hₒ·Wₒ): image-major columns, one row per input channel.
+        let mut compact = vec![0f32; inputs * cols];
+        for (c, row) in compact.chunks_mut(cols).enumerate() {
+            for (n, cell) in row.chunks_mut(cells).enumerate() {
+                cell.copy_from_slice(&y[((first + n) * inputs + c) * cells..][..cells]);
+            }
+        }
+        let mut z = vec![0f32; q * q * rows * cols];
+        for (tap, out) in z.chunks_mut(rows * cols).enumerate() {
+            let w = View::rows(&packed[tap * inputs * rows..], rows).t();
+            gemm_into(
+                out,
+                cols,
+                false,
+                rows,
+                cols,
+                inputs,
+                w,
+                View::rows(&compact, cols),
+                1,
+            )?;
+        }
+        let (height, width) = (self.height, self.width);
+        let mut line = vec![0f32; self.grid_w];
+        for (index, out) in dst.chunks_mut(height * width).enumerate() {
+            let (n, c) = (index / self.channels, index % self.channels);
+            // A pixel that no block reaches keeps the bias alone, as in `depth_to_space`.
+            out.fill(bias[c]);
+            for (r, t) in (0..s).flat_map(|r| (0..s).map(move |t| (r, t))) {
+                let row = (c * s + r) * s + t;
+                // Block (i, j) at phase (r, t) is pixel (i·s + r − p, j·s + t − p); the blocks
+                // whose pixel is inside.
+                let (i_lo, i_hi) = self.valid(self.grid_h, height, r);
+                let (j_lo, j_hi) = self.valid(self.grid_w, width, t);
+                for i in i_lo..i_hi {
+                    line.fill(0.0);
+                    for tap in 0..q * q {
+                        let (a, b) = (tap / q, tap % q);
+                        if i < a || i - a >= ho {
+                            continue;
+                        }
+                        let src = &z[(tap * rows + row) * cols + n * cells + (i - a) * wo..][..wo];
+                        for (d, v) in line[b..b + wo].iter_mut().zip(src) {
+                            *d += v;
+                        }
+                    }
+                    let py = i * s + r - p;
+                    let start = py * width + j_lo * s + t - p;
+                    let pixels = out[start..].iter_mut().step_by(s);
+                    for (o, v) in pixels.zip(&line[j_lo..j_hi]) {
+                        *o = v + bias[c];
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// dW_ab = dY · X[:, offset_ab ..]ᵀ, packed like `pack_weight`; the taps run in parallel.
-    fn weight_grad(&self, dy: &[f32], x: &[f32], outputs: usize) -> Result<Vec<f32>> {
+    pub(super) fn weight_grad(&self, dy: &[f32], x: &[f32], outputs: usize) -> Result<Vec<f32>> {
         let (rows, m, stored) = (self.rows(), self.columns(), self.stored_columns());
         let mut dw = vec![0f32; self.taps * self.taps * outputs * rows];
         let offsets: Vec<usize> = self.tap_offsets().map(|(_, offset)| offset).collect();
@@ -449,303 +563,71 @@ fn scatter(s: usize, dst: &mut [f32], src: &[f32]) {
     }
 }
 
-fn dims4(layout: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
-    match layout.dims() {
-        &[a, b, c, d] => Ok((a, b, c, d)),
-        other => fail(format!(
-            "conv: {what} has shape {other:?}, expected 4 dimensions"
-        )),
-    }
-}
-
-/// Checks a (out/in, in/out, k, k) weight and an (outputs) bias against the input channels.
-fn check_weight(
-    w: (usize, usize, usize, usize),
-    bias: &[usize],
-    inputs: usize,
-    transposed: bool,
-) -> Result<(usize, usize)> {
-    let (w_in, w_out) = if transposed { (w.0, w.1) } else { (w.1, w.0) };
-    if w_in != inputs || w.2 != w.3 || bias != [w_out] {
-        return fail(format!(
-            "conv: weight {w:?} and bias {bias:?} do not match {inputs} input channels"
-        ));
-    }
-    Ok((w_out, w.2))
-}
-
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+/// The guarded value, also after a panic elsewhere (the data is plain numbers).
+pub(super) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
-/// Per-channel sums of an (N, C, L) tensor.
-fn channel_sums(data: &[f32], channels: usize, plane: usize) -> Vec<f32> {
-    let mut sums = vec![0f32; channels];
-    for (i, p) in data.chunks(plane).enumerate() {
-        sums[i % channels] += p.iter().sum::<f32>();
-    }
-    sums
-}
+#[cfg(test)]
+mod tests {
+    use super::*;
 
-/// SiLU after the bias, fused into the op: `apply` keeps the pre-activation for `grad`.
-#[derive(Default)]
-struct FusedSilu {
-    enabled: bool,
-    pre: Mutex<Option<Vec<f32>>>,
-}
-
-impl FusedSilu {
-    fn new(enabled: bool) -> Self {
-        Self {
-            enabled,
-            pre: Mutex::default(),
-        }
+    fn numbers(len: usize, seed: u64) -> Vec<f32> {
+        let mut state = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (0..len)
+            .map(|_| {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
     }
 
-    fn apply(&self, y: &mut Vec<f32>) {
-        if self.enabled {
-            let out = silu_all(y);
-            *lock(&self.pre) = Some(std::mem::replace(y, out));
-        }
-    }
-
-    /// The gradient before the activation, from the gradient after it.
-    fn grad(&self, g: &[f32]) -> Result<Option<Vec<f32>>> {
-        if !self.enabled {
-            return Ok(None);
-        }
-        let pre = match lock(&self.pre).take() {
-            Some(pre) => pre,
-            None => return fail("conv: SiLU pre-activation missing (backward ran twice?)".into()),
-        };
-        Ok(Some(silu_grad_all(&pre, g)))
-    }
-}
-
-/// conv2d (`transposed` = false) or conv_transpose2d over (input, weight, bias), then `silu`.
-/// The two are adjoint: with the plan of the large image, a conv reads it through
-/// space-to-depth and writes the small grid, a transposed conv does the reverse, and each one's
-/// backward is the other's forward plus the weight gradient.
-struct GemmConv {
-    stride: usize,
-    pad: usize,
-    transposed: bool,
-    silu: FusedSilu,
-    /// The forward's packed weight, reused by the input gradient.
-    packed: Mutex<Option<Vec<f32>>>,
-    /// The forward's input in the layout the weight gradient reads (the space-to-depth blocks
-    /// of a conv's image, the grid of a transposed conv's input); freed with the graph.
-    saved: Mutex<Option<Vec<f32>>>,
-}
-
-impl GemmConv {
-    /// The plan of the large image, and the output and input channel counts of the weight read
-    /// as a conv weight (O, C, k, k): a transposed weight (C_in, C_out, k, k) is one with
-    /// O = C_in over C = C_out.
-    fn plan(&self, dims: (usize, usize, usize, usize), outputs: usize, k: usize) -> Result<Plan> {
-        if !self.transposed {
-            return Plan::new(dims, k, self.stride, self.pad);
-        }
-        let (n, _c, h, w) = dims;
-        let side = |len: usize| ((len.max(1) - 1) * self.stride + k).checked_sub(2 * self.pad);
-        let (Some(height), Some(width)) = (side(h), side(w)) else {
-            return fail(format!(
-                "conv_transpose: kernel {k}, stride {}, padding {} do not fit a {h}×{w} input",
-                self.stride, self.pad
-            ));
-        };
-        let plan = Plan::new((n, outputs, height, width), k, self.stride, self.pad)?;
-        if (plan.out_h, plan.out_w) != (h, w) {
-            return fail(format!("conv_transpose: {h}×{w} input is not reachable"));
-        }
-        Ok(plan)
-    }
-
-    /// The input in the layout its weight gradient reads.
-    fn saved_input(&self, plan: &Plan, x: &[f32], small: usize) -> Vec<f32> {
-        if self.transposed {
-            plan.onto_grid(x, small)
-        } else {
-            plan.space_to_depth(x)
-        }
-    }
-}
-
-impl CustomOp3 for GemmConv {
-    fn name(&self) -> &'static str {
-        if self.transposed {
-            "gemm-conv-transpose2d"
-        } else {
-            "gemm-conv2d"
-        }
-    }
-
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        ws: &CpuStorage,
-        wl: &Layout,
-        bs: &CpuStorage,
-        bl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let dims = dims4(xl, "input")?;
-        let (outputs, k) = check_weight(dims4(wl, "weight")?, bl.dims(), dims.1, self.transposed)?;
-        let plan = self.plan(dims, outputs, k)?;
-        let (x, w, b) = (
-            cpu_slice(xs, xl, "input")?,
-            cpu_slice(ws, wl, "weight")?,
-            cpu_slice(bs, bl, "bias")?,
-        );
-        // Channels of the small side: a conv's outputs, a transposed conv's inputs.
-        let small = if self.transposed { dims.1 } else { outputs };
-        let input = self.saved_input(&plan, x, small);
-        let packed = plan.pack_weight(w, small);
-        let (mut y, shape) = if self.transposed {
-            let mut y = plan.depth_to_space(&plan.input_grad(&packed, &input, small)?);
-            let plane = plan.height * plan.width;
-            for (i, p) in y.chunks_mut(plane).enumerate() {
-                let add = b[i % outputs];
-                p.iter_mut().for_each(|v| *v += add);
+    /// The transposed forward without the grid gives the grid formulation's bits, on the
+    /// decoder's shapes (4 → 8 → … at stride 2) and on odd sizes, strides and paddings.
+    #[test]
+    fn transposed_forward_equals_the_grid_formulation_bit_for_bit() {
+        // (batch, inputs, outputs, input side, kernel, stride, padding)
+        let cases = [
+            (16, 64, 32, 4, 4, 2, 1),
+            (16, 32, 16, 8, 4, 2, 1),
+            (5, 16, 3, 32, 4, 2, 1),
+            (2, 7, 5, 5, 4, 2, 0),
+            (3, 4, 6, 6, 3, 1, 1),
+            (1, 3, 2, 4, 6, 3, 2),
+        ];
+        for (index, &(n, inputs, outputs, side, k, s, p)) in cases.iter().enumerate() {
+            let large = (side - 1) * s + k - 2 * p;
+            let plan = Plan::new((n, outputs, large, large), k, s, p).unwrap();
+            assert_eq!((plan.out_h, plan.out_w), (side, side));
+            let seed = index as u64;
+            let y = numbers(n * inputs * side * side, seed);
+            let w = numbers(inputs * outputs * k * k, seed + 100);
+            let bias = numbers(outputs, seed + 200);
+            let packed = plan.pack_weight(&w, inputs);
+            let grid = plan.onto_grid(&y, inputs);
+            let mut expected =
+                plan.depth_to_space(&plan.input_grad(&packed, &grid, inputs).unwrap());
+            for (i, plane) in expected.chunks_mut(large * large).enumerate() {
+                plane.iter_mut().for_each(|v| *v += bias[i % outputs]);
             }
-            (y, (plan.batch, outputs, plan.height, plan.width))
-        } else {
-            let grid = plan.forward(&packed, &input, outputs)?;
-            let y = plan.off_grid(&grid, plan.columns(), outputs, Some(b));
-            (y, (plan.batch, outputs, plan.out_h, plan.out_w))
-        };
-        *lock(&self.saved) = Some(input);
-        *lock(&self.packed) = Some(packed);
-        self.silu.apply(&mut y);
-        Ok((CpuStorage::F32(y), Shape::from(shape)))
+            // One image per chunk, two, and the whole batch in one.
+            for images in [1, 2, n] {
+                let got = plan
+                    .transposed_forward_by(&packed, &y, inputs, &bias, images)
+                    .unwrap();
+                assert_eq!(got.len(), expected.len());
+                for (i, (g, e)) in got.iter().zip(&expected).enumerate() {
+                    assert_eq!(
+                        g.to_bits(),
+                        e.to_bits(),
+                        "case {index}, {images} images a chunk, element {i}: {g} against {e}"
+                    );
+                }
+            }
+        }
     }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _b: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let dims = x.dims4()?;
-        let (w0, w1, k, _) = w.dims4()?;
-        let (outputs, small) = if self.transposed { (w1, w0) } else { (w0, w0) };
-        let plan = self.plan(dims, outputs, k)?;
-        let device = x.device();
-        // The output gradient in the layout the weight gradient reads, and the bias gradient.
-        let (dy, db) = with_data(grad, "gradient", |g| {
-            let pre = self.silu.grad(g)?;
-            let g = pre.as_deref().unwrap_or(g);
-            let plane = g.len() / (plan.batch * outputs);
-            let dy = if self.transposed {
-                plan.space_to_depth(g)
-            } else {
-                plan.onto_grid(g, outputs)
-            };
-            Ok((dy, channel_sums(g, outputs, plane)))
-        })?;
-        let input = match lock(&self.saved).take() {
-            Some(input) => input,
-            None => with_data(x, "input", |x| Ok(self.saved_input(&plan, x, small)))?,
-        };
-        let (grid, blocks) = if self.transposed {
-            (&input, &dy)
-        } else {
-            (&dy, &input)
-        };
-        let dw = plan.unpack_weight(&plan.weight_grad(grid, blocks, small)?, small);
-        drop(input);
-        let dx = if needs_grad(x) {
-            let packed = match lock(&self.packed).take() {
-                Some(packed) => packed,
-                None => with_data(w, "weight", |w| Ok(plan.pack_weight(w, small)))?,
-            };
-            let dx = if self.transposed {
-                let dx_grid = plan.forward(&packed, &dy, small)?;
-                plan.off_grid(&dx_grid, plan.columns(), small, None)
-            } else {
-                plan.depth_to_space(&plan.input_grad(&packed, &dy, small)?)
-            };
-            Some(Tensor::from_vec(dx, dims, device)?)
-        } else {
-            None
-        };
-        Ok((
-            dx,
-            Some(Tensor::from_vec(dw, w.shape(), device)?),
-            Some(Tensor::from_vec(db, outputs, device)?),
-        ))
-    }
-}
-
-/// What follows the bias inside a fused conv op.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Post {
-    Linear,
-    Silu,
-}
-
-fn apply(x: &Tensor, weight: &Tensor, bias: &Tensor, op: GemmConv) -> Result<Tensor> {
-    x.contiguous()?
-        .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
-}
-
-fn op(stride: usize, pad: usize, transposed: bool, post: Post) -> GemmConv {
-    GemmConv {
-        stride,
-        pad,
-        transposed,
-        silu: FusedSilu::new(post == Post::Silu),
-        packed: Mutex::default(),
-        saved: Mutex::default(),
-    }
-}
-
-/// conv2d(x, weight) + bias through gemm (same numbers as candle's `conv2d` with dilation 1
-/// and one group, followed by a per-channel bias). The kernel must be a multiple of the stride.
-pub fn conv2d(
-    x: &Tensor,
-    weight: &Tensor,
-    bias: &Tensor,
-    stride: usize,
-    pad: usize,
-) -> Result<Tensor> {
-    conv2d_post(x, weight, bias, stride, pad, Post::Linear)
-}
-
-/// `conv2d` followed by `post` in the same op (one graph node instead of two).
-pub fn conv2d_post(
-    x: &Tensor,
-    weight: &Tensor,
-    bias: &Tensor,
-    stride: usize,
-    pad: usize,
-    post: Post,
-) -> Result<Tensor> {
-    apply(x, weight, bias, op(stride, pad, false, post))
-}
-
-/// conv_transpose2d(x, weight) + bias through gemm (candle's `conv_transpose2d` with output
-/// padding 0 and dilation 1, followed by a per-channel bias).
-pub fn conv_transpose2d(
-    x: &Tensor,
-    weight: &Tensor,
-    bias: &Tensor,
-    stride: usize,
-    pad: usize,
-) -> Result<Tensor> {
-    conv_transpose2d_post(x, weight, bias, stride, pad, Post::Linear)
-}
-
-/// `conv_transpose2d` followed by `post` in the same op.
-pub fn conv_transpose2d_post(
-    x: &Tensor,
-    weight: &Tensor,
-    bias: &Tensor,
-    stride: usize,
-    pad: usize,
-    post: Post,
-) -> Result<Tensor> {
-    apply(x, weight, bias, op(stride, pad, true, post))
 }
