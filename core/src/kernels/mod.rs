@@ -37,6 +37,22 @@ pub(crate) fn for_each_chunk(
     data.chunks_mut(len).enumerate().for_each(|(i, c)| f(i, c));
 }
 
+/// [`for_each_chunk`] with a fallible `f`: every chunk runs, and the call returns an error one
+/// of them gave.
+pub(crate) fn try_for_each_chunk(
+    data: &mut [f32],
+    len: usize,
+    f: impl Fn(usize, &mut [f32]) -> Result<()> + Sync + Send,
+) -> Result<()> {
+    let result = std::sync::Mutex::new(Ok(()));
+    for_each_chunk(data, len, |index, chunk| {
+        if let Err(e) = f(index, chunk) {
+            *result.lock().unwrap_or_else(|p| p.into_inner()) = Err(e);
+        }
+    });
+    result.into_inner().unwrap_or_else(|p| p.into_inner())
+}
+
 pub(crate) fn threads() -> usize {
     #[cfg(not(target_arch = "wasm32"))]
     {

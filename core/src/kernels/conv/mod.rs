@@ -102,8 +102,9 @@ struct GemmConv {
     silu: FusedSilu,
     /// The forward's packed weight, reused by the input gradient.
     packed: Mutex<Option<Vec<f32>>>,
-    /// The forward's input in the layout the weight gradient reads (the space-to-depth blocks
-    /// of a conv's image, the grid of a transposed conv's input); freed with the graph.
+    /// A conv's input in the layout its weight gradient reads (the space-to-depth blocks of
+    /// the image), kept by the forward and freed with the graph. A transposed conv's forward
+    /// does not need its input's grid, so its backward makes it.
     saved: Mutex<Option<Vec<f32>>>,
 }
 

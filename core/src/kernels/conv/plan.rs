@@ -17,7 +17,7 @@ use std::sync::Mutex;
 use candle_core::Result;
 
 use super::super::gemm::{gemm_into, gemm_threads, View};
-use super::super::{fail, for_each_chunk, threads};
+use super::super::{fail, for_each_chunk, threads, try_for_each_chunk};
 
 /// The large image side of a convolution: N images of C channels, H × W, read by a k × k
 /// kernel with stride s and zero padding p into Hₒ × Wₒ outputs.
@@ -334,15 +334,10 @@ impl Plan {
     ) -> Result<Vec<f32>> {
         let plane = self.height * self.width;
         let mut image = vec![0f32; self.image_len()];
-        let result = Mutex::new(Ok(()));
-        for_each_chunk(&mut image, images * self.channels * plane, |index, dst| {
-            let first = index * images;
+        try_for_each_chunk(&mut image, images * self.channels * plane, |index, dst| {
             let count = dst.len() / (self.channels * plane);
-            if let Err(e) = self.transposed_chunk(packed, y, inputs, bias, first, count, dst) {
-                *lock(&result) = Err(e);
-            }
-        });
-        result.into_inner().unwrap_or(Ok(()))?;
+            self.transposed_chunk(packed, y, inputs, bias, index * images, count, dst)
+        })?;
         Ok(image)
     }
 
@@ -425,8 +420,7 @@ impl Plan {
         let (rows, m, stored) = (self.rows(), self.columns(), self.stored_columns());
         let mut dw = vec![0f32; self.taps * self.taps * outputs * rows];
         let offsets: Vec<usize> = self.tap_offsets().map(|(_, offset)| offset).collect();
-        let result = Mutex::new(Ok(()));
-        for_each_chunk(&mut dw, outputs * rows, |tap, dst| {
+        try_for_each_chunk(&mut dw, outputs * rows, |tap, dst| {
             let xt = View {
                 data: &x[offsets[tap]..],
                 rs: stored,
@@ -438,7 +432,7 @@ impl Plan {
             } else {
                 threads()
             };
-            if let Err(e) = gemm_into(
+            gemm_into(
                 dst,
                 rows,
                 false,
@@ -448,11 +442,8 @@ impl Plan {
                 View::rows(dy, m),
                 xt,
                 parallelism,
-            ) {
-                *lock(&result) = Err(e);
-            }
-        });
-        result.into_inner().unwrap_or(Ok(()))?;
+            )
+        })?;
         Ok(dw)
     }
 }
