@@ -367,3 +367,99 @@ fn tokenizer_overfits_a_tiny_batch_through_straight_through_samples() {
     // Measured: 578 → 59 (×0.10) in 60 updates.
     assert!(last < 0.2 * first, "reconstruction {first} → {last}");
 }
+
+/// The page's integer decoder against the float one, on the committed DynaDreamer export and
+/// latents sampled from real BEV frames: the frames agree to a few thousandths, and as u8
+/// pixels differ by at most one level (about 2 % do).
+#[test]
+fn the_integer_decoder_matches_the_float_decoder_of_the_committed_export() {
+    use dynadreamer_core::wm::tokenizer::{QuantizedDecoder, Tokenizer, TokenizerConfig};
+    let bytes = std::fs::read("../www/weights/wm.safetensors").unwrap();
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
+    let params = Params::loaded(
+        dynadreamer_core::quant::dequantise_all(tensors).unwrap(),
+        &Device::Cpu,
+    );
+    let config = TokenizerConfig {
+        image: 64,
+        channels: 32,
+        groups: 32,
+        classes: 32,
+    };
+    let tok = Tokenizer::new(&params.pp("tokenizer"), config).unwrap();
+    let logits = tok.encode(&bev_batch(64, 8)).unwrap();
+    let probs = candle_nn::ops::softmax_last_dim(&logits).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let sample = straight_through_sample(&probs, &mut rng)
+        .unwrap()
+        .flatten_from(1)
+        .unwrap();
+    let floats = sample.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let columns = tok.from_latent_columns().unwrap();
+    let float_frames = tok
+        .decode_sampled(&floats, &columns)
+        .unwrap()
+        .permute((0, 2, 3, 1))
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let integer_frames = QuantizedDecoder::new(&tok)
+        .unwrap()
+        .decode(&floats)
+        .unwrap();
+    assert_eq!(integer_frames.len(), float_frames.len());
+    let clamp = |v: f32| v.clamp(0.0, 1.0);
+    let mse = float_frames
+        .iter()
+        .zip(&integer_frames)
+        .map(|(a, b)| (clamp(*a) - clamp(*b)).powi(2) as f64)
+        .sum::<f64>()
+        / float_frames.len() as f64;
+    let psnr = -10.0 * mse.max(1e-20).log10();
+    let worst = float_frames
+        .iter()
+        .zip(&integer_frames)
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    let u8_of = |v: f32| (clamp(v) * 255.0).round() as i32;
+    let differing = float_frames
+        .iter()
+        .zip(&integer_frames)
+        .filter(|(a, b)| u8_of(**a) != u8_of(**b))
+        .count();
+    let level_gap = float_frames
+        .iter()
+        .zip(&integer_frames)
+        .map(|(a, b)| (u8_of(*a) - u8_of(*b)).abs())
+        .max()
+        .unwrap();
+    let share = differing as f64 / float_frames.len() as f64;
+    println!("integer against float decoder: PSNR {psnr:.1} dB, largest difference {worst:.2e}, u8 values differing {share:.4}");
+    assert!(psnr > 50.0, "PSNR {psnr} dB");
+    assert!(worst < 1e-2, "largest difference {worst}");
+    // The largest difference is under half a level: a value differs only by rounding to the
+    // other side of a half, and by one level.
+    assert_eq!(level_gap, 1);
+    assert!(
+        share < 0.05,
+        "{differing} u8 values of {} differ",
+        float_frames.len()
+    );
+}
+
+/// The integer decoder's fingerprint; `web/tests/determinism.rs` checks the same golden file
+/// in wasm.
+const GOLDEN_QUANTIZED_DECODE: &str = include_str!("golden/quantized_decode_seed0_4.hex");
+
+#[test]
+fn integer_decoder_fingerprint_is_the_golden_value() {
+    use dynadreamer_core::wm::tokenizer::quantized_decode_fingerprint;
+    let cpu_tokenizer = || dynadreamer_core::wm::model::WmConfig::cpu().tokenizer;
+    let hash = quantized_decode_fingerprint(cpu_tokenizer(), 0, 4).unwrap();
+    assert_eq!(hash, GOLDEN_QUANTIZED_DECODE.trim());
+    assert_ne!(
+        quantized_decode_fingerprint(cpu_tokenizer(), 1, 4).unwrap(),
+        hash
+    );
+}

@@ -69,8 +69,10 @@ extern "C" {
     pub(crate) fn now() -> f64;
 }
 
-/// Tokenizer speed in this runtime, as JSON: `{"candle": {decode_ms, train_step_ms}, "fast":
-/// {...}}` for the `cpu` preset's 64 × 64 tokenizer on `batch` frames (median of `reps`).
+/// Tokenizer speed in this runtime, as JSON: `{"candle": {decode_ms, sampled_decode_ms,
+/// train_step_ms}, "fast": {...}, integer_decode_ms, ...}` for the `cpu` preset's 64 × 64
+/// tokenizer on `batch` frames (median of `reps`); `integer_decode_speedup` is the float
+/// sampled decode's time over the integer decoder's (the demo's).
 #[wasm_bindgen(js_name = tokenizerSpeed)]
 pub fn tokenizer_speed(batch: u32, reps: u32) -> Result<String, JsError> {
     use dynadreamer_core::nn::Kernels;
@@ -82,13 +84,17 @@ pub fn tokenizer_speed(batch: u32, reps: u32) -> Result<String, JsError> {
     };
     let (candle, fast) = (run(Kernels::Candle)?, run(Kernels::Fast)?);
     Ok(format!(
-        "{{\"candle\": {{\"decode_ms\": {:.2}, \"train_step_ms\": {:.2}}}, \"fast\": {{\"decode_ms\": {:.2}, \"train_step_ms\": {:.2}}}, \"decode_speedup\": {:.2}, \"train_step_speedup\": {:.2}}}",
+        "{{\"candle\": {{\"decode_ms\": {:.2}, \"sampled_decode_ms\": {:.2}, \"train_step_ms\": {:.2}}}, \"fast\": {{\"decode_ms\": {:.2}, \"sampled_decode_ms\": {:.2}, \"train_step_ms\": {:.2}}}, \"integer_decode_ms\": {:.2}, \"decode_speedup\": {:.2}, \"train_step_speedup\": {:.2}, \"integer_decode_speedup\": {:.2}}}",
         candle.decode_ms,
+        candle.sampled_decode_ms,
         candle.train_step_ms,
         fast.decode_ms,
+        fast.sampled_decode_ms,
         fast.train_step_ms,
+        fast.integer_decode_ms,
         candle.decode_ms / fast.decode_ms,
-        candle.train_step_ms / fast.train_step_ms
+        candle.train_step_ms / fast.train_step_ms,
+        fast.sampled_decode_ms / fast.integer_decode_ms
     ))
 }
 

@@ -58,6 +58,17 @@ fn bad_scenario_is_an_error_not_a_panic() {
     assert!(world_fingerprint("moon", 1, 10).is_err());
 }
 
+/// The integer decoder gives the native golden fingerprint: the same bits in wasm (simd128
+/// `i32x4.dot_i16x8_s`) as natively (SSE2 `pmaddwd`).
+#[wasm_bindgen_test]
+fn integer_decoder_fingerprint_matches_the_native_golden_value() {
+    let cpu_tokenizer = dynadreamer_core::wm::model::WmConfig::cpu().tokenizer;
+    assert_eq!(
+        dynadreamer_core::wm::tokenizer::quantized_decode_fingerprint(cpu_tokenizer, 0, 4).unwrap(),
+        include_str!("../../core/tests/golden/quantized_decode_seed0_4.hex").trim()
+    );
+}
+
 /// The gemm kernels run in wasm and time against candle's built-in ones (figures printed).
 #[wasm_bindgen_test]
 fn tokenizer_speed_reports_both_kernel_sets() {
@@ -69,6 +80,7 @@ fn tokenizer_speed_reports_both_kernel_sets() {
         "decode_ms",
         "train_step_ms",
         "decode_speedup",
+        "integer_decode_ms",
     ] {
         assert!(json.contains(key), "{key} in {json}");
     }

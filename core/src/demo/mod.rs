@@ -32,7 +32,7 @@ use crate::egodyn::{EgoDynConfig, EgoDynamics};
 use crate::nn::Params;
 use crate::sim::task::{EndEvent, RewardTerms};
 use crate::wm::model::{WmConfig, WorldModel};
-use crate::wm::tokenizer::Tokenizer;
+use crate::wm::tokenizer::{QuantizedDecoder, Tokenizer};
 
 pub(crate) fn fail<T>(message: String) -> Result<T> {
     Err(candle_core::Error::Msg(message))
@@ -101,9 +101,9 @@ pub struct Models {
     /// None: the expert drives (and the world model only imagines).
     pub actor: Option<Actor>,
     pub ego: Option<EgoDynamics>,
-    /// The tokenizer's first decoder layer transposed, made at the first inline decode (a
-    /// session whose frames are decoded in other workers never needs it).
-    decoder_columns: std::sync::OnceLock<Vec<f32>>,
+    /// The tokenizer's decoder in integers, made at the first inline decode (a session whose
+    /// frames are decoded in other workers never needs it).
+    decoder: std::sync::OnceLock<QuantizedDecoder>,
 }
 
 fn load(bytes: &[u8], what: &str) -> Result<HashMap<String, Tensor>> {
@@ -165,7 +165,7 @@ impl Models {
             _ => None,
         };
         Ok(Self {
-            decoder_columns: std::sync::OnceLock::new(),
+            decoder: std::sync::OnceLock::new(),
             card,
             wm: world,
             actor,
@@ -253,29 +253,34 @@ impl TickTiming {
 }
 
 /// Latents (count, latent) to RGB u8 frames (side × side × 3 each), in one decoder batch.
-pub(crate) fn decode_frames(
-    tokenizer: &Tokenizer,
-    latents: &[f32],
-    columns: &[f32],
-) -> Result<Vec<Vec<u8>>> {
-    let frames = tokenizer.decode_sampled(latents, columns)?;
-    let side = tokenizer.config.image;
-    let rgb = frames
-        .clamp(0f32, 1f32)?
-        .permute((0, 2, 3, 1))?
-        .flatten_all()?
-        .to_vec1::<f32>()?;
+pub(crate) fn decode_frames(decoder: &QuantizedDecoder, latents: &[f32]) -> Result<Vec<Vec<u8>>> {
+    let rgb = decoder.decode(latents)?;
+    let side = decoder.side();
     Ok(rgb
         .chunks(side * side * 3)
-        .map(|f| f.iter().map(|v| (v * 255.0).round() as u8).collect())
+        .map(|f| {
+            f.iter()
+                .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+                .collect()
+        })
         .collect())
+}
+
+impl Models {
+    /// The decoder of inline decodes, made at the first.
+    pub(crate) fn decoder(&self) -> Result<&QuantizedDecoder> {
+        if let Some(d) = self.decoder.get() {
+            return Ok(d);
+        }
+        let d = QuantizedDecoder::new(&self.wm.tokenizer)?;
+        Ok(self.decoder.get_or_init(|| d))
+    }
 }
 
 /// The world model's BEV decoder alone, for decoding a session's imagined latents elsewhere
 /// (the page runs it in its own workers).
 pub struct FrameDecoder {
-    tokenizer: Tokenizer,
-    columns: Vec<f32>,
+    decoder: QuantizedDecoder,
 }
 
 impl FrameDecoder {
@@ -284,20 +289,12 @@ impl FrameDecoder {
         let params = Params::loaded(load(wm, "world-model")?, &Device::Cpu);
         let tokenizer = Tokenizer::new(&params.pp("tokenizer"), card.wm.tokenizer.clone())?;
         Ok(Self {
-            columns: tokenizer.from_latent_columns()?,
-            tokenizer,
+            decoder: QuantizedDecoder::new(&tokenizer)?,
         })
     }
 
     /// `latents`, count × latent floats (as `Tick::imagined_latents`), to RGB u8 frames.
     pub fn decode(&self, latents: &[f32]) -> Result<Vec<Vec<u8>>> {
-        let width = self.tokenizer.config.latent();
-        if latents.is_empty() || !latents.len().is_multiple_of(width) {
-            return fail(format!(
-                "decoder: {} floats are not a whole number of latents of {width}",
-                latents.len()
-            ));
-        }
-        decode_frames(&self.tokenizer, latents, &self.columns)
+        decode_frames(&self.decoder, latents)
     }
 }

@@ -289,17 +289,7 @@ impl Session {
         } else {
             let floats = Tensor::cat(&latents, 0)?.flatten_all()?.to_vec1::<f32>()?;
             if self.decode_inline {
-                let columns = match m.decoder_columns.get() {
-                    Some(c) => c,
-                    None => {
-                        let c = m.wm.tokenizer.from_latent_columns()?;
-                        m.decoder_columns.get_or_init(|| c)
-                    }
-                };
-                (
-                    decode_frames(&m.wm.tokenizer, &floats, columns)?,
-                    Vec::new(),
-                )
+                (decode_frames(m.decoder()?, &floats)?, Vec::new())
             } else {
                 (Vec::new(), floats)
             }

@@ -7,6 +7,7 @@
 use candle_core::{Result, Tensor};
 use serde::{Deserialize, Serialize};
 
+use crate::kernels::conv::quantized::QuantizedConvTranspose;
 use crate::kernels::conv::{self, Post};
 use crate::nn::{silu_with, Init, Kernels, Linear, Params};
 
@@ -217,11 +218,133 @@ impl Tokenizer {
     }
 }
 
-/// Median milliseconds of the tokenizer's two uses: decoding `batch` latents (what the demo
-/// does per imagined frame batch) and an encoder + decoder training step on `batch` images.
+/// The tokenizer's decoder for inference with integer transposed convs
+/// ([`QuantizedConvTranspose`]): the same first layer and SiLU as [`Tokenizer::decode_sampled`],
+/// then each transposed conv in 11-bit weights and 13-bit activations, channel-last. Its frames
+/// are within about a thousandth of the float decoder's and have the same bits on every
+/// platform; in wasm it takes about half the time.
+pub struct QuantizedDecoder {
+    from_latent: Linear,
+    columns: Vec<f32>,
+    layers: Vec<QuantizedConvTranspose>,
+    config: TokenizerConfig,
+}
+
+impl QuantizedDecoder {
+    pub fn new(tokenizer: &Tokenizer) -> Result<Self> {
+        let layers = tokenizer
+            .decoder
+            .iter()
+            .map(|conv| {
+                let (inputs, outputs, _, _) = conv.weight.dims4()?;
+                let weight = conv.weight.to_dtype(candle_core::DType::F32)?;
+                let bias = conv.bias.to_dtype(candle_core::DType::F32)?;
+                QuantizedConvTranspose::new(
+                    &weight.flatten_all()?.to_vec1::<f32>()?,
+                    &bias.to_vec1::<f32>()?,
+                    inputs,
+                    outputs,
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            from_latent: tokenizer.from_latent.clone(),
+            columns: tokenizer.from_latent_columns()?,
+            layers,
+            config: tokenizer.config.clone(),
+        })
+    }
+
+    /// The frames' side in pixels.
+    pub fn side(&self) -> usize {
+        self.config.image
+    }
+
+    /// Frames (count, side, side, 3), channel-last, from `latents` (count × latent floats), one-hot
+    /// in each group as a sample is (or dense).
+    pub fn decode(&self, latents: &[f32]) -> Result<Vec<f32>> {
+        let width = self.config.latent();
+        if latents.is_empty() || !latents.len().is_multiple_of(width) {
+            return Err(candle_core::Error::Msg(format!(
+                "decoder: {} floats are not a whole number of latents of {width}",
+                latents.len()
+            )));
+        }
+        let count = latents.len() / width;
+        let pre =
+            match self
+                .from_latent
+                .forward_one_hot(latents, self.config.groups, &self.columns)?
+            {
+                Some(pre) => pre,
+                None => self.from_latent.forward(&Tensor::from_slice(
+                    latents,
+                    (count, width),
+                    &candle_core::Device::Cpu,
+                )?)?,
+            };
+        let pre = crate::kernels::elementwise::silu(&pre)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        // (count, top, 4, 4) to channel-last (count, 4, 4, top).
+        let top = pre.len() / count / 16;
+        let mut x = vec![0f32; pre.len()];
+        for (from, to) in pre.chunks(top * 16).zip(x.chunks_mut(top * 16)) {
+            for (c, plane) in from.chunks(16).enumerate() {
+                for (p, &v) in plane.iter().enumerate() {
+                    to[p * top + c] = v;
+                }
+            }
+        }
+        let mut side = 4;
+        for (i, layer) in self.layers.iter().enumerate() {
+            let post = if i + 1 == self.layers.len() {
+                Post::Linear
+            } else {
+                Post::Silu
+            };
+            x = layer.forward(&x, count, side, side, post)?;
+            side *= 2;
+        }
+        Ok(x)
+    }
+}
+
+/// The integer decoder's determinism fingerprint: a tokenizer of `config` with seeded
+/// weights ([`Params::seeded`]) decoding `frames` one-hot latents (group g's class is
+/// (7g + 3f + seed) mod classes in frame f), hashed over every output float's bits. It must come
+/// out the same natively and in wasm; both check one golden value.
+pub fn quantized_decode_fingerprint(
+    config: TokenizerConfig,
+    seed: u64,
+    frames: usize,
+) -> Result<String> {
+    let params = Params::seeded(seed, &candle_core::Device::Cpu);
+    let tokenizer = Tokenizer::new(&params.pp("tokenizer"), config.clone())?;
+    let decoder = QuantizedDecoder::new(&tokenizer)?;
+    let mut latents = vec![0f32; frames * config.latent()];
+    for f in 0..frames {
+        for g in 0..config.groups {
+            let class = (7 * g + 3 * f + seed as usize) % config.classes;
+            latents[(f * config.groups + g) * config.classes + class] = 1.0;
+        }
+    }
+    let mut hash = crate::util::TrajectoryHash::new();
+    for v in decoder.decode(&latents)? {
+        hash.bytes(&v.to_bits().to_le_bytes());
+    }
+    Ok(hash.hex())
+}
+
+/// Median milliseconds of the tokenizer's uses: decoding `batch` dense latents, decoding
+/// `batch` sampled (one-hot) latents as the demo does per imagined strip, the same with the
+/// integer decoder ([`QuantizedDecoder`], the demo's), and an encoder + decoder training step
+/// on `batch` images.
 #[derive(Clone, Copy, Debug, Serialize)]
 pub struct TokenizerSpeed {
     pub decode_ms: f64,
+    pub sampled_decode_ms: f64,
+    pub integer_decode_ms: f64,
     pub train_step_ms: f64,
 }
 
@@ -245,6 +368,17 @@ pub fn speed(
     let images = Tensor::from_vec(pixels, (batch, 3, side, side), &device)?;
     let latent = (tok.encode(&images)?.flatten_from(1)? * 0.1)?.detach();
     let decode_ms = crate::util::median_ms(reps, now_ms, || tok.decode(&latent).map(drop))?;
+    let mut samples = vec![0f32; batch * config.latent()];
+    for (i, group) in samples.chunks_mut(config.classes).enumerate() {
+        group[(i * 7) % config.classes] = 1.0;
+    }
+    let columns = tok.from_latent_columns()?;
+    let sampled_decode_ms = crate::util::median_ms(reps, now_ms, || {
+        tok.decode_sampled(&samples, &columns).map(drop)
+    })?;
+    let integer = QuantizedDecoder::new(&tok)?;
+    let integer_decode_ms =
+        crate::util::median_ms(reps, now_ms, || integer.decode(&samples).map(drop))?;
     let train_step_ms = crate::util::median_ms(reps, now_ms, || {
         let z = tok.encode(&images)?.flatten_from(1)?;
         let loss = tok.reconstruction_loss(&tok.decode(&z)?, &images)?;
@@ -252,6 +386,8 @@ pub fn speed(
     })?;
     Ok(TokenizerSpeed {
         decode_ms,
+        sampled_decode_ms,
+        integer_decode_ms,
         train_step_ms,
     })
 }

@@ -13,6 +13,7 @@
 //! Method: see [`plan`]; in short, implicit gemm on a space-to-depth grid, no im2col.
 
 mod plan;
+pub mod quantized;
 
 use std::sync::Mutex;
 
