@@ -206,6 +206,24 @@ pub enum DiagCommand {
         #[arg(long)]
         no_traffic: bool,
     },
+    /// The training's imagination on the states the exported agent drives into: how often the
+    /// imagined lane rule or the continuation head ends a rollout, by the real speed it started at
+    Imagination {
+        /// An export folder (`dynadreamer export`) with an actor, e.g. www/weights.
+        #[arg(long)]
+        weights: std::path::PathBuf,
+        #[arg(long, default_value_t = 20)]
+        episodes: usize,
+        /// Imagine from every this many steps of each episode.
+        #[arg(long, default_value_t = 5)]
+        every: usize,
+        #[arg(long, default_value_t = 16)]
+        horizon: usize,
+        #[arg(long, default_value_t = 1_000_000)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
     /// The expert with i.i.d. steering noise: its out-of-lane rate per σ.
     Noise {
         #[arg(long, default_value = "urban")]

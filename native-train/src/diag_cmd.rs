@@ -493,3 +493,220 @@ pub fn clone_cmd(
         seconds: t0.elapsed().as_secs_f64(),
     })
 }
+
+/// Real speeds (m/s) that bound the bins of `diag imagination`.
+pub const SPEED_BINS: [f64; 3] = [2.0, 5.0, 8.0];
+
+/// One row of `diag imagination`: the imagined rollouts that started at real speeds in one bin.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct ImaginationRow {
+    /// "[lo, hi) m/s" or "all".
+    pub speed: String,
+    pub rollouts: usize,
+    /// Share of rollouts whose ν fell to 0 within the horizon: ĉ·rule < ½ at some step.
+    pub ended: f64,
+    /// Share ended at a step where the lane (or clearance) rule read the state as out.
+    pub ended_by_rule: f64,
+    /// Share ended at a step where the continuation head alone gave ĉ < ½.
+    pub ended_by_head: f64,
+    /// Mean step (1-based) at which ended rollouts ended.
+    pub ended_at: f64,
+    /// Mean Σ_t γ^t ν_t r̂_t over the horizon (γ = 0.99).
+    pub imagined_return: f64,
+    /// Mean real speed the rollouts started at (m/s).
+    pub start_speed: f64,
+    /// Mean speed the privileged head reads in the first imagined state (m/s).
+    pub first_speed: f64,
+    /// ... and in the last imagined state of the horizon (or the one the rollout ended in).
+    pub last_speed: f64,
+    /// Mean speed the privileged head reads in the alive imagined states (m/s).
+    pub imagined_speed: f64,
+    /// Mean sampled throttle/brake command of the alive imagined steps.
+    pub imagined_acc: f64,
+}
+
+/// What `diag imagination` reports for one export.
+#[derive(Clone, Debug, Serialize)]
+pub struct ImaginationReport {
+    pub weights: String,
+    pub variant: String,
+    pub episodes: usize,
+    pub every: usize,
+    pub horizon: usize,
+    pub rows: Vec<ImaginationRow>,
+}
+
+/// The training's imagination, measured on the states the agent drives into: the exported
+/// agent drives `episodes` S1 episodes (urban, training pool, randomised, seeds from `seed`) with
+/// its mean action; every `every` steps, from the episode's KV cache, the world model imagines
+/// `horizon` steps with actions sampled from the actor as training does (ψ held). Each
+/// rollout is classified by what ended it: the imagined lane rule (`wm.imagined_lane_limit`)
+/// or the continuation head, and binned by the real speed it started from.
+pub fn imagination_cmd(
+    weights: &Path,
+    episodes: usize,
+    every: usize,
+    horizon: usize,
+    seed: u64,
+) -> Result<ImaginationReport> {
+    use candle_core::{Device, Tensor, D};
+    use dynadreamer_core::agent::actor::clip_action;
+    use dynadreamer_core::agent::pilot::{Driver, Pilot};
+    use dynadreamer_core::metrics::driving::Condition;
+    use dynadreamer_core::wm::model::Outcomes;
+    if every == 0 || horizon == 0 {
+        bail!("diag imagination: --every and --horizon must be at least 1");
+    }
+    let models = crate::run_dir::load_export(weights)?;
+    let card = &models.card;
+    let Some(actor) = models.actor.as_ref() else {
+        bail!("diag imagination: {} has no actor", weights.display());
+    };
+    let wm = &models.wm;
+    let pilot = Pilot {
+        wm,
+        actor: Some(actor),
+        ego: models.ego.as_ref(),
+    };
+    let config = EnvConfig::new(Scenario::Urban).with_bev_size(card.wm.tokenizer.image);
+    let mut env = DrivingEnv::new(config)?;
+    let options = Condition::parse("S1")
+        .map_err(anyhow::Error::msg)?
+        .reset_options();
+    let v_des = env.config.reward.v_des;
+    let (mut wm_rng, mut actor_rng) = (
+        ChaCha8Rng::seed_from_u64(seed ^ 0xe7a1),
+        ChaCha8Rng::seed_from_u64(seed ^ 0xac7),
+    );
+    let mut imagine_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x1a6);
+    let mut sample_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5a);
+    let bins = SPEED_BINS.len() + 1;
+    // Per bin: rollouts, ended, by rule, by head, Σ ended-at, Σ return, Σ speed, Σ acc, alive
+    // steps, Σ start speed, Σ first speed, Σ last speed.
+    let mut sums = vec![[0f64; 12]; bins];
+    let scalar = |t: &Tensor| -> Result<f64> { Ok(t.flatten_all()?.to_vec1::<f32>()?[0] as f64) };
+    for episode in 0..episodes {
+        let (mut obs, mut info) = env.reset(seed + episode as u64, &options)?;
+        let mut driver = Driver::new(card.wm.width, &Device::Cpu)?;
+        for step in 0.. {
+            let state = info.ego.to_array().map(|x| x as f32);
+            let action = pilot.act(
+                &mut driver,
+                &obs.bev,
+                state,
+                false,
+                &mut wm_rng,
+                &mut actor_rng,
+            )?;
+            if step % every == 0 {
+                if let Some(start) = driver.rollout_start()? {
+                    let bin = SPEED_BINS.iter().filter(|&&b| info.speed >= b).count();
+                    let out = wm.rollout(
+                        start,
+                        horizon,
+                        Outcomes::Predict,
+                        &mut imagine_rng,
+                        |h, z, psi| {
+                            let features = wm.actor_features(z, h, psi)?;
+                            clip_action(&actor.dist(&features)?.sample(&mut sample_rng)?)
+                        },
+                        |p, _a, _alive| Ok(p.clone()),
+                    )?;
+                    let s = &mut sums[bin];
+                    s[0] += 1.0;
+                    s[9] += info.speed;
+                    let mut discount = 1.0;
+                    for t in 0..horizon {
+                        let (z, h) = match (out.latents.get(t + 1), out.hidden.get(t + 1)) {
+                            (Some(z), Some(h)) => (z, h),
+                            _ => (&out.final_latent, &out.final_hidden),
+                        };
+                        let (_, head) = wm.reward_and_continue(h)?;
+                        let rule = match wm.imagined_rules(z, h) {
+                            Some(keep) => scalar(&keep?)?,
+                            None => 1.0,
+                        };
+                        let read = wm
+                            .privileged(&Tensor::cat(
+                                &[&out.latents[t], &out.hidden[t]],
+                                D::Minus1,
+                            )?)
+                            .transpose()?;
+                        s[5] += discount * scalar(&out.rewards[t])?;
+                        let speed = match read {
+                            Some(read) => read.flatten_all()?.to_vec1::<f32>()?[2] as f64 * v_des,
+                            None => f64::NAN,
+                        };
+                        s[6] += speed;
+                        if t == 0 {
+                            s[10] += speed;
+                        }
+                        let last = t + 1 == horizon || scalar(&out.continues[t])? < 0.5;
+                        if last {
+                            s[11] += speed;
+                        }
+                        s[7] += scalar(&out.actions[t])?;
+                        s[8] += 1.0;
+                        discount *= 0.99;
+                        if scalar(&out.continues[t])? < 0.5 {
+                            s[1] += 1.0;
+                            s[2] += (rule == 0.0) as u8 as f64;
+                            s[3] += (scalar(&head)? < 0.5) as u8 as f64;
+                            s[4] += (t + 1) as f64;
+                            break;
+                        }
+                    }
+                }
+            }
+            let next = env.step([action[0] as f64, action[1] as f64])?;
+            (obs, info) = (next.obs, next.info);
+            if info.end.is_some() {
+                break;
+            }
+        }
+        eprintln!("diag imagination: episode {}/{episodes}", episode + 1);
+    }
+    let row = |label: String, s: &[f64; 12]| {
+        let share = |x: f64| if s[0] > 0.0 { x / s[0] } else { f64::NAN };
+        let per_step = |x: f64| if s[8] > 0.0 { x / s[8] } else { f64::NAN };
+        ImaginationRow {
+            speed: label,
+            rollouts: s[0] as usize,
+            ended: share(s[1]),
+            ended_by_rule: share(s[2]),
+            ended_by_head: share(s[3]),
+            ended_at: if s[1] > 0.0 { s[4] / s[1] } else { f64::NAN },
+            imagined_return: share(s[5]),
+            start_speed: share(s[9]),
+            first_speed: share(s[10]),
+            last_speed: share(s[11]),
+            imagined_speed: per_step(s[6]),
+            imagined_acc: per_step(s[7]),
+        }
+    };
+    let mut rows: Vec<ImaginationRow> = (0..bins)
+        .map(|b| {
+            let lo = if b == 0 { 0.0 } else { SPEED_BINS[b - 1] };
+            let label = match SPEED_BINS.get(b) {
+                Some(hi) => format!("[{lo}, {hi}) m/s"),
+                None => format!("≥ {lo} m/s"),
+            };
+            row(label, &sums[b])
+        })
+        .collect();
+    let mut total = [0f64; 12];
+    for s in &sums {
+        for (t, v) in total.iter_mut().zip(s) {
+            *t += v;
+        }
+    }
+    rows.push(row("all".into(), &total));
+    Ok(ImaginationReport {
+        weights: weights.display().to_string(),
+        variant: format!("{:?}", card.wm.variant).to_lowercase(),
+        episodes,
+        every,
+        horizon,
+        rows,
+    })
+}

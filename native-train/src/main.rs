@@ -512,6 +512,44 @@ fn diag(what: DiagCommand) -> Result<()> {
             episodes,
             json,
         } => diag_noise(scenario, &sigma, episodes, json),
+        DiagCommand::Imagination {
+            weights,
+            episodes,
+            every,
+            horizon,
+            seed,
+            json,
+        } => {
+            let r = diag_cmd::imagination_cmd(&weights, episodes, every, horizon, seed)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{} ({}): {} episodes, imagining {} steps every {} steps",
+                    r.weights, r.variant, r.episodes, r.horizon, r.every
+                );
+                println!("| real speed | rollouts | ended | by the lane rule | by the head | ended at step | imagined return | real speed at the start (m/s) | read speed, first / last imagined step (m/s) | read speed, mean (m/s) | sampled acc, mean |");
+                println!("|---|---|---|---|---|---|---|---|---|---|---|");
+                for row in &r.rows {
+                    println!(
+                        "| {} | {} | {:.2} | {:.2} | {:.2} | {:.1} | {:.2} | {:.1} | {:.1} / {:.1} | {:.1} | {:.2} |",
+                        row.speed,
+                        row.rollouts,
+                        row.ended,
+                        row.ended_by_rule,
+                        row.ended_by_head,
+                        row.ended_at,
+                        row.imagined_return,
+                        row.start_speed,
+                        row.first_speed,
+                        row.last_speed,
+                        row.imagined_speed,
+                        row.imagined_acc
+                    );
+                }
+            }
+            Ok(())
+        }
     }
 }
 

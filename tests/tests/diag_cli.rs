@@ -1,5 +1,6 @@
 //! `dynadreamer diag`: the perfect-model diagnostic writes its run folder and names bad
-//! settings; the noise diagnostic refuses a bad σ; the cloning diagnostic runs at toy size.
+//! settings; the noise diagnostic refuses a bad σ; the cloning diagnostic runs at toy size; the
+//! imagination diagnostic counts every rollout on the committed export.
 
 use dynadreamer_core::sim::env::Scenario;
 use dynadreamer_train::diag_cmd::{noise_cmd, perfect_model_cmd};
@@ -91,4 +92,38 @@ fn clone_diagnostic_clones_the_expert_and_names_bad_settings() {
             .to_string();
         assert!(err.contains("diag clone"), "{err}");
     }
+}
+
+/// `diag imagination` on the committed DynaDreamer export, one episode: every rollout lands in
+/// one speed bin and in "all", the shares are shares, and the privileged head's speed in the
+/// first imagined state follows the real speed it starts from (ψ carries the ego state).
+#[test]
+fn imagination_diagnostic_counts_every_rollout_on_the_committed_export() {
+    use dynadreamer_train::diag_cmd::{imagination_cmd, SPEED_BINS};
+    let weights = std::path::Path::new("../www/weights");
+    let r = imagination_cmd(weights, 1, 10, 4, 1_000_000).unwrap();
+    assert_eq!(r.rows.len(), SPEED_BINS.len() + 2);
+    let (bins, all) = r.rows.split_at(SPEED_BINS.len() + 1);
+    let all = &all[0];
+    assert_eq!(all.speed, "all");
+    assert!(all.rollouts > 0);
+    assert_eq!(bins.iter().map(|b| b.rollouts).sum::<usize>(), all.rollouts);
+    for row in &r.rows {
+        if row.rollouts > 0 {
+            for share in [row.ended, row.ended_by_rule, row.ended_by_head] {
+                assert!((0.0..=1.0).contains(&share), "{row:?}");
+            }
+            assert!(row.ended_by_rule <= row.ended && row.ended_by_head <= row.ended);
+        }
+    }
+    assert!(
+        (all.first_speed - all.start_speed).abs() < 2.0,
+        "imagined {} m/s from {} m/s",
+        all.first_speed,
+        all.start_speed
+    );
+    let err = imagination_cmd(weights, 1, 0, 4, 0)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("--every"), "{err}");
 }
