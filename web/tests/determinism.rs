@@ -86,6 +86,49 @@ fn tokenizer_speed_reports_both_kernel_sets() {
     }
 }
 
+/// The linear layer equals candle's x·Wᵀ + b in wasm, through its dot-product path (up to four
+/// rows) and through gemm (five), at sizes with and without a remainder of 16 inputs.
+#[wasm_bindgen_test]
+fn linear_matches_candle_in_wasm_for_few_and_many_rows() {
+    use candle_core::{Device, Tensor};
+    let values = |n: usize, seed: usize| -> Vec<f32> {
+        (0..n)
+            .map(|i| (((i + seed) * 7919) % 199) as f32 / 99.0 - 1.0)
+            .collect()
+    };
+    for (rows, inputs, outputs) in [(1, 1024, 256), (1, 37, 3), (4, 1280, 7), (5, 64, 33)] {
+        let x = Tensor::from_vec(values(rows * inputs, 1), (rows, inputs), &Device::Cpu).unwrap();
+        let w =
+            Tensor::from_vec(values(outputs * inputs, 2), (outputs, inputs), &Device::Cpu).unwrap();
+        let b = Tensor::from_vec(values(outputs, 3), outputs, &Device::Cpu).unwrap();
+        let fast = dynadreamer_core::kernels::linear::linear(&x, &w, &b).unwrap();
+        let reference = x
+            .matmul(&w.t().unwrap())
+            .unwrap()
+            .broadcast_add(&b)
+            .unwrap();
+        let worst = (&fast - &reference)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let scale = reference
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(
+            worst <= 1e-5 * scale.max(1.0),
+            "{rows}×{inputs}→{outputs}: {worst}"
+        );
+    }
+}
+
 /// The gemm convolution equals candle's in wasm too (simd128 kernels), forward and backward.
 #[wasm_bindgen_test]
 fn gemm_conv_matches_candle_in_wasm() {
