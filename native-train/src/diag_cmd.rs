@@ -536,6 +536,62 @@ pub struct ImaginationReport {
     pub rows: Vec<ImaginationRow>,
 }
 
+/// Adds one imagined rollout to its bin's sums: rollouts, ended, by rule, by head, Σ ended-at,
+/// Σ return, Σ read speed, Σ acc, steps, Σ start speed, Σ first and Σ last read speed.
+fn record_rollout(
+    wm: &dynadreamer_core::wm::model::WorldModel,
+    out: &dynadreamer_core::wm::model::Imagined,
+    horizon: usize,
+    v_des: f64,
+    start_speed: f64,
+    s: &mut [f64; 12],
+) -> Result<()> {
+    use candle_core::{Tensor, D};
+    let scalar = |t: &Tensor| -> Result<f64> { Ok(t.flatten_all()?.to_vec1::<f32>()?[0] as f64) };
+    s[0] += 1.0;
+    s[9] += start_speed;
+    let mut discount = 1.0;
+    for t in 0..horizon {
+        // The state step t leads into, which its continuation and the rules read.
+        let (z, h) = match (out.latents.get(t + 1), out.hidden.get(t + 1)) {
+            (Some(z), Some(h)) => (z, h),
+            _ => (&out.final_latent, &out.final_hidden),
+        };
+        let (_, head) = wm.reward_and_continue(h)?;
+        let rule = match wm.imagined_rules(z, h) {
+            Some(keep) => scalar(&keep?)?,
+            None => 1.0,
+        };
+        let read = wm
+            .privileged(&Tensor::cat(&[&out.latents[t], &out.hidden[t]], D::Minus1)?)
+            .transpose()?;
+        let speed = match read {
+            Some(read) => read.flatten_all()?.to_vec1::<f32>()?[2] as f64 * v_des,
+            None => f64::NAN,
+        };
+        let ended = scalar(&out.continues[t])? < 0.5;
+        s[5] += discount * scalar(&out.rewards[t])?;
+        s[6] += speed;
+        if t == 0 {
+            s[10] += speed;
+        }
+        if ended || t + 1 == horizon {
+            s[11] += speed;
+        }
+        s[7] += scalar(&out.actions[t])?;
+        s[8] += 1.0;
+        discount *= 0.99;
+        if ended {
+            s[1] += 1.0;
+            s[2] += (rule == 0.0) as u8 as f64;
+            s[3] += (scalar(&head)? < 0.5) as u8 as f64;
+            s[4] += (t + 1) as f64;
+            break;
+        }
+    }
+    Ok(())
+}
+
 /// The training's imagination, measured on the states the agent drives into: the exported
 /// agent drives `episodes` S1 episodes (urban, training pool, randomised, seeds from `seed`) with
 /// its mean action; every `every` steps, from the episode's KV cache, the world model imagines
@@ -549,7 +605,7 @@ pub fn imagination_cmd(
     horizon: usize,
     seed: u64,
 ) -> Result<ImaginationReport> {
-    use candle_core::{Device, Tensor, D};
+    use candle_core::Device;
     use dynadreamer_core::agent::actor::clip_action;
     use dynadreamer_core::agent::pilot::{Driver, Pilot};
     use dynadreamer_core::metrics::driving::Condition;
@@ -584,7 +640,6 @@ pub fn imagination_cmd(
     // Per bin: rollouts, ended, by rule, by head, Σ ended-at, Σ return, Σ speed, Σ acc, alive
     // steps, Σ start speed, Σ first speed, Σ last speed.
     let mut sums = vec![[0f64; 12]; bins];
-    let scalar = |t: &Tensor| -> Result<f64> { Ok(t.flatten_all()?.to_vec1::<f32>()?[0] as f64) };
     for episode in 0..episodes {
         let (mut obs, mut info) = env.reset(seed + episode as u64, &options)?;
         let mut driver = Driver::new(card.wm.width, &Device::Cpu)?;
@@ -612,50 +667,7 @@ pub fn imagination_cmd(
                         },
                         |p, _a, _alive| Ok(p.clone()),
                     )?;
-                    let s = &mut sums[bin];
-                    s[0] += 1.0;
-                    s[9] += info.speed;
-                    let mut discount = 1.0;
-                    for t in 0..horizon {
-                        let (z, h) = match (out.latents.get(t + 1), out.hidden.get(t + 1)) {
-                            (Some(z), Some(h)) => (z, h),
-                            _ => (&out.final_latent, &out.final_hidden),
-                        };
-                        let (_, head) = wm.reward_and_continue(h)?;
-                        let rule = match wm.imagined_rules(z, h) {
-                            Some(keep) => scalar(&keep?)?,
-                            None => 1.0,
-                        };
-                        let read = wm
-                            .privileged(&Tensor::cat(
-                                &[&out.latents[t], &out.hidden[t]],
-                                D::Minus1,
-                            )?)
-                            .transpose()?;
-                        s[5] += discount * scalar(&out.rewards[t])?;
-                        let speed = match read {
-                            Some(read) => read.flatten_all()?.to_vec1::<f32>()?[2] as f64 * v_des,
-                            None => f64::NAN,
-                        };
-                        s[6] += speed;
-                        if t == 0 {
-                            s[10] += speed;
-                        }
-                        let last = t + 1 == horizon || scalar(&out.continues[t])? < 0.5;
-                        if last {
-                            s[11] += speed;
-                        }
-                        s[7] += scalar(&out.actions[t])?;
-                        s[8] += 1.0;
-                        discount *= 0.99;
-                        if scalar(&out.continues[t])? < 0.5 {
-                            s[1] += 1.0;
-                            s[2] += (rule == 0.0) as u8 as f64;
-                            s[3] += (scalar(&head)? < 0.5) as u8 as f64;
-                            s[4] += (t + 1) as f64;
-                            break;
-                        }
-                    }
+                    record_rollout(wm, &out, horizon, v_des, info.speed, &mut sums[bin])?;
                 }
             }
             let next = env.step([action[0] as f64, action[1] as f64])?;
