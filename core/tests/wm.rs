@@ -440,7 +440,7 @@ fn the_integer_decoder_matches_the_float_decoder_of_the_committed_export() {
     assert!(worst < 1e-2, "largest difference {worst}");
     // The largest difference is under half a level: a value differs only by rounding to the
     // other side of a half, and by one level.
-    assert_eq!(level_gap, 1);
+    assert!(level_gap <= 1, "u8 values {level_gap} levels apart");
     assert!(
         share < 0.05,
         "{differing} u8 values of {} differ",

@@ -217,6 +217,9 @@ pub enum DiagCommand {
         /// Imagine from every this many steps of each episode.
         #[arg(long, default_value_t = 5)]
         every: usize,
+        /// Real tokens each imagination starts from (the `cpu` preset's run.imagination_context).
+        #[arg(long, default_value_t = 8)]
+        context: usize,
         #[arg(long, default_value_t = 16)]
         horizon: usize,
         #[arg(long, default_value_t = 1_000_000)]

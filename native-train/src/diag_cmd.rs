@@ -517,7 +517,7 @@ pub struct ImaginationRow {
     pub start_speed: f64,
     /// Mean speed the privileged head reads in the first imagined state (m/s).
     pub first_speed: f64,
-    /// ... and in the last imagined state of the horizon (or the one the rollout ended in).
+    /// ... and in the state the rollout ended in, or s_H after the whole horizon.
     pub last_speed: f64,
     /// Mean speed the privileged head reads in the alive imagined states (m/s).
     pub imagined_speed: f64,
@@ -532,6 +532,8 @@ pub struct ImaginationReport {
     pub variant: String,
     pub episodes: usize,
     pub every: usize,
+    /// Real tokens each imagination starts from.
+    pub context: usize,
     pub horizon: usize,
     pub rows: Vec<ImaginationRow>,
 }
@@ -562,21 +564,24 @@ fn record_rollout(
             Some(keep) => scalar(&keep?)?,
             None => 1.0,
         };
-        let read = wm
-            .privileged(&Tensor::cat(&[&out.latents[t], &out.hidden[t]], D::Minus1)?)
-            .transpose()?;
-        let speed = match read {
-            Some(read) => read.flatten_all()?.to_vec1::<f32>()?[2] as f64 * v_des,
-            None => f64::NAN,
+        let read_speed = |z: &Tensor, h: &Tensor| -> Result<f64> {
+            Ok(match wm.privileged(&Tensor::cat(&[z, h], D::Minus1)?) {
+                Some(read) => read?.flatten_all()?.to_vec1::<f32>()?[2] as f64 * v_des,
+                None => f64::NAN,
+            })
         };
-        let ended = scalar(&out.continues[t])? < 0.5;
+        let speed = read_speed(&out.latents[t], &out.hidden[t])?;
+        // As `rollout` does: ν falls unless ĉ·rule ≥ ½ (a NaN ends it too).
+        let continued = scalar(&out.continues[t])?;
+        let ended = continued.is_nan() || continued < 0.5;
         s[5] += discount * scalar(&out.rewards[t])?;
         s[6] += speed;
         if t == 0 {
             s[10] += speed;
         }
         if ended || t + 1 == horizon {
-            s[11] += speed;
+            // The state the rollout ended in, or s_H.
+            s[11] += read_speed(z, h)?;
         }
         s[7] += scalar(&out.actions[t])?;
         s[8] += 1.0;
@@ -594,14 +599,16 @@ fn record_rollout(
 
 /// The training's imagination, measured on the states the agent drives into: the exported
 /// agent drives `episodes` S1 episodes (urban, training pool, randomised, seeds from `seed`) with
-/// its mean action; every `every` steps, from the episode's KV cache, the world model imagines
-/// `horizon` steps with actions sampled from the actor as training does (ψ held). Each
+/// its mean action; every `every` steps, from the episode's last `context` real tokens (warmed
+/// up in one pass), the world model imagines `horizon` steps with actions sampled from the actor,
+/// as training imagines from `run.imagination_context` replayed tokens (ψ held). Each
 /// rollout is classified by what ended it: the imagined lane rule (`wm.imagined_lane_limit`)
 /// or the continuation head, and binned by the real speed it started from.
 pub fn imagination_cmd(
     weights: &Path,
     episodes: usize,
     every: usize,
+    context: usize,
     horizon: usize,
     seed: u64,
 ) -> Result<ImaginationReport> {
@@ -610,11 +617,18 @@ pub fn imagination_cmd(
     use dynadreamer_core::agent::pilot::{Driver, Pilot};
     use dynadreamer_core::metrics::driving::Condition;
     use dynadreamer_core::wm::model::Outcomes;
-    if every == 0 || horizon == 0 {
-        bail!("diag imagination: --every and --horizon must be at least 1");
+    if every == 0 || horizon == 0 || context == 0 {
+        bail!("diag imagination: --every, --context and --horizon must be at least 1");
     }
     let models = crate::run_dir::load_export(weights)?;
     let card = &models.card;
+    if context + horizon > card.wm.seq_len {
+        bail!(
+            "diag imagination: --context {context} + --horizon {horizon} is past the {} tokens \
+             the world model was trained on",
+            card.wm.seq_len
+        );
+    }
     let Some(actor) = models.actor.as_ref() else {
         bail!("diag imagination: {} has no actor", weights.display());
     };
@@ -654,7 +668,9 @@ pub fn imagination_cmd(
                 &mut actor_rng,
             )?;
             if step % every == 0 {
-                if let Some(start) = driver.rollout_start()? {
+                if let Some(start) =
+                    driver.rollout_start_from_last(wm, context, &mut imagine_rng)?
+                {
                     let bin = SPEED_BINS.iter().filter(|&&b| info.speed >= b).count();
                     let out = wm.rollout(
                         start,
@@ -718,6 +734,7 @@ pub fn imagination_cmd(
         variant: format!("{:?}", card.wm.variant).to_lowercase(),
         episodes,
         every,
+        context,
         horizon,
         rows,
     })

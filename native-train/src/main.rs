@@ -516,17 +516,18 @@ fn diag(what: DiagCommand) -> Result<()> {
             weights,
             episodes,
             every,
+            context,
             horizon,
             seed,
             json,
         } => {
-            let r = diag_cmd::imagination_cmd(&weights, episodes, every, horizon, seed)?;
+            let r = diag_cmd::imagination_cmd(&weights, episodes, every, context, horizon, seed)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
                 println!(
-                    "{} ({}): {} episodes, imagining {} steps every {} steps",
-                    r.weights, r.variant, r.episodes, r.horizon, r.every
+                    "{} ({}): {} episodes, imagining {} steps from {} real tokens every {} steps",
+                    r.weights, r.variant, r.episodes, r.horizon, r.context, r.every
                 );
                 println!("| real speed | rollouts | ended | by the lane rule | by the head | ended at step | imagined return | real speed at the start (m/s) | read speed, first / last imagined step (m/s) | read speed, mean (m/s) | sampled acc, mean |");
                 println!("|---|---|---|---|---|---|---|---|---|---|---|");

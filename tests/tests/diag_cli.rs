@@ -101,7 +101,7 @@ fn clone_diagnostic_clones_the_expert_and_names_bad_settings() {
 fn imagination_diagnostic_counts_every_rollout_on_the_committed_export() {
     use dynadreamer_train::diag_cmd::{imagination_cmd, SPEED_BINS};
     let weights = std::path::Path::new("../www/weights");
-    let r = imagination_cmd(weights, 1, 10, 4, 1_000_000).unwrap();
+    let r = imagination_cmd(weights, 1, 10, 8, 4, 1_000_000).unwrap();
     assert_eq!(r.rows.len(), SPEED_BINS.len() + 2);
     let (bins, all) = r.rows.split_at(SPEED_BINS.len() + 1);
     let all = &all[0];
@@ -122,8 +122,12 @@ fn imagination_diagnostic_counts_every_rollout_on_the_committed_export() {
         all.first_speed,
         all.start_speed
     );
-    let err = imagination_cmd(weights, 1, 0, 4, 0)
+    let err = imagination_cmd(weights, 1, 0, 8, 4, 0)
         .unwrap_err()
         .to_string();
     assert!(err.contains("--every"), "{err}");
+    let err = imagination_cmd(weights, 1, 5, 16, 16, 0)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("past the 24 tokens"), "{err}");
 }

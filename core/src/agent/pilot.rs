@@ -184,6 +184,38 @@ impl Driver {
         self.tokens.len()
     }
 
+    /// The start of an imagination from the last `k` real tokens alone, run through the
+    /// transformer in one pass (`WorldModel::warm_up`), as training starts each imagination from
+    /// `run.imagination_context` replayed tokens; None before the first token.
+    pub fn rollout_start_from_last(
+        &self,
+        wm: &WorldModel,
+        k: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Option<RolloutStart>> {
+        if self.tokens.is_empty() || k == 0 {
+            return Ok(None);
+        }
+        let recent = &self.tokens[self.tokens.len().saturating_sub(k)..];
+        let z = Tensor::cat(&recent.iter().map(|t| &t.0).collect::<Vec<_>>(), 1)?;
+        let actions = Tensor::cat(&recent.iter().map(|t| &t.1).collect::<Vec<_>>(), 1)?;
+        let psi = recent
+            .iter()
+            .map(|t| t.2.as_ref())
+            .collect::<Option<Vec<_>>>()
+            .map(|p| Tensor::cat(&p, 1))
+            .transpose()?;
+        let start = wm.warm_up(
+            crate::wm::model::WarmUp {
+                context: crate::wm::model::ContextInput::Latents(&z),
+                actions: &actions,
+                psi: psi.as_ref(),
+            },
+            rng,
+        )?;
+        Ok(Some(start))
+    }
+
     /// The state an imagined rollout continues from (None before the first token).
     pub fn rollout_start(&self) -> Result<Option<RolloutStart>> {
         let Some((_, _, psi)) = self.tokens.last() else {

@@ -29,6 +29,8 @@ use super::Post;
 const WEIGHT_LEVELS: f32 = 1023.0;
 const INPUT_LEVELS: f32 = 4095.0;
 const MAX_INPUTS: usize = 512;
+/// Magnitudes below this are zeros to the quantiser (their reciprocal scales would overflow).
+const TINY: f32 = 1e-30;
 /// Input pixels per tile: each of the tile's rows is multiplied by the same weight vectors.
 const ROWS: usize = 4;
 
@@ -71,7 +73,7 @@ impl QuantizedConvTranspose {
             .map(|co| {
                 let column: Vec<f32> = (0..inputs * 16).map(|i| at(i / 16, co, i % 16)).collect();
                 let max = largest_magnitude(&column);
-                if max > 0.0 {
+                if max > TINY {
                     max / WEIGHT_LEVELS
                 } else {
                     1.0
@@ -89,7 +91,9 @@ impl QuantizedConvTranspose {
                         let co = b * block + lane;
                         for ci in [2 * j, 2 * j + 1] {
                             packed.push(if co < outputs {
-                                (at(ci, co, t) / scales[co]).round() as i16
+                                round_to_even(at(ci, co, t) / scales[co])
+                                    .clamp(-WEIGHT_LEVELS, WEIGHT_LEVELS)
+                                    as i16
                             } else {
                                 0
                             });
@@ -207,14 +211,15 @@ fn quantize_rows(x: &[f32], width: usize, padded_rows: usize) -> (Vec<i32>, Vec<
     let mut scales = Vec::with_capacity(x.len() / width);
     for (row, out) in x.chunks(width).zip(words.chunks_mut(pairs)) {
         let max = largest_magnitude(row);
-        let scale = if max > 0.0 && max.is_finite() {
-            max / INPUT_LEVELS
-        } else {
-            1.0
-        };
-        let inverse = 1.0 / scale;
+        // A row below 1e-30 (or one with an infinity) is read as zeros: its inverse scale would
+        // overflow, and the bound on the sums needs |q| ≤ 4095.
+        let usable = max.is_finite() && max > TINY;
+        let scale = if usable { max / INPUT_LEVELS } else { 1.0 };
+        let inverse = if usable { 1.0 / scale } else { 0.0 };
         for (word, pair) in out.iter_mut().zip(row.chunks(2)) {
-            let q = |v: f32| (round_to_even(v * inverse) as i16) as u16 as u32;
+            let q = |v: f32| {
+                (round_to_even(v * inverse).clamp(-INPUT_LEVELS, INPUT_LEVELS) as i16) as u16 as u32
+            };
             *word = (q(pair[0]) | (q(pair[1]) << 16)) as i32;
         }
         scales.push(scale);
