@@ -86,16 +86,18 @@ fn tokenizer_speed_reports_both_kernel_sets() {
     }
 }
 
+/// n deterministic values in [−1, 1], shifted by `seed`: the kernel tests' inputs.
+fn values(n: usize, seed: usize) -> Vec<f32> {
+    (0..n)
+        .map(|i| (((i + seed) * 7919) % 199) as f32 / 99.0 - 1.0)
+        .collect()
+}
+
 /// The linear layer equals candle's x·Wᵀ + b in wasm, through its dot-product path (up to four
 /// rows) and through gemm (five), at sizes with and without a remainder of 16 inputs.
 #[wasm_bindgen_test]
 fn linear_matches_candle_in_wasm_for_few_and_many_rows() {
     use candle_core::{Device, Tensor};
-    let values = |n: usize, seed: usize| -> Vec<f32> {
-        (0..n)
-            .map(|i| (((i + seed) * 7919) % 199) as f32 / 99.0 - 1.0)
-            .collect()
-    };
     for (rows, inputs, outputs) in [(1, 1024, 256), (1, 37, 3), (4, 1280, 7), (5, 64, 33)] {
         let x = Tensor::from_vec(values(rows * inputs, 1), (rows, inputs), &Device::Cpu).unwrap();
         let w =
@@ -133,11 +135,6 @@ fn linear_matches_candle_in_wasm_for_few_and_many_rows() {
 #[wasm_bindgen_test]
 fn gemm_conv_matches_candle_in_wasm() {
     use candle_core::{Device, Tensor, Var};
-    let values = |n: usize, seed: usize| -> Vec<f32> {
-        (0..n)
-            .map(|i| (((i + seed) * 7919) % 199) as f32 / 99.0 - 1.0)
-            .collect()
-    };
     let x = Var::from_vec(values(2 * 3 * 16 * 16, 1), (2, 3, 16, 16), &Device::Cpu).unwrap();
     let w = Var::from_vec(values(8 * 3 * 4 * 4, 2), (8, 3, 4, 4), &Device::Cpu).unwrap();
     let b = Var::from_vec(values(8, 3), 8, &Device::Cpu).unwrap();
